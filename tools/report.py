@@ -13,7 +13,13 @@ summary's ``ekf`` figures):
   falls) and ΔY along the track (arc length s) with the regions shaded;
 - ``timeseries.png`` — ΔY, V_x, δ and a_y against simulated time (safe stops shaded), and
   the estimate's lateral error when a run's estimate differs from its actual state;
-- ``regions.png`` — region-wise max |ΔY| and RMS ΔY as grouped bars.
+- ``regions.png`` — region-wise max |ΔY| and RMS ΔY as grouped bars;
+- EKF runs only (:mod:`tools.report_ekf`): ``ekf_states.png`` — estimated against actual
+  β, ψ̇, F_yF, F_yR (paper Fig. 14) and ``ekf_window.png`` — the 0.3 s relative-pose window
+  and its errors (Figs. 15–16), each over the lap and zoomed into regions F and H.
+
+:func:`region_bars` draws the paper's Fig. 12 style (max |ΔY| as wide light bars, RMS ΔY as
+narrow dark bars inside) on one axis, for :mod:`tools.experiment`.
 """
 
 from __future__ import annotations
@@ -69,6 +75,12 @@ def _summary_from_traj(run_dir: Path, config: dict, traj: dict, track: Track) ->
     dy = traj["dy_m"]
     n = dy.size
     regions = region_table(track, traj["s_m"], dy, traj["speed_mps"])
+    ekf = None
+    if config.get("mode") == "srpt-ekf" and "est_beta_rad" in traj and n:
+        from tools.report_ekf import ekf_stats
+
+        ekf = ekf_stats(track, traj)
+        ekf["noise_set"] = config.get("noise_set")
     return {
         "mode": config.get("mode", "?"), "delay": config.get("delay", "?"),
         "seed": config.get("seed", "?"), "run_id": config.get("run_id", run_dir.name),
@@ -81,6 +93,8 @@ def _summary_from_traj(run_dir: Path, config: dict, traj: dict, track: Track) ->
         else math.nan,
         "safe_stops": int(np.sum(np.diff(traj["safe_stop"]) > 0) + (traj["safe_stop"][0] > 0))
         if n else 0,
+        "noise_set": config.get("noise_set") if config.get("mode") == "srpt-ekf" else None,
+        "ekf": ekf,
     }
 
 
@@ -104,10 +118,32 @@ def load_run(run_dir: str | Path) -> RunData:
                    False)
 
 
+def noise_set_of(summary: dict) -> int | None:
+    """The noise set of an srpt-ekf run (None for other modes)."""
+    if summary.get("mode") != "srpt-ekf":
+        return None
+    ns = summary.get("noise_set")
+    if ns is None and isinstance(summary.get("ekf"), dict):
+        ns = summary["ekf"].get("noise_set")
+    return ns
+
+
+def delay_name(summary: dict) -> str:
+    """The delay preset's name ("none", "paper") or a link file's stem."""
+    return Path(str(summary.get("delay"))).stem
+
+
+def mode_name(summary: dict) -> str:
+    """The mode, with the noise set for srpt-ekf: "srpt-ekf n3"."""
+    ns = noise_set_of(summary)
+    return f"{summary.get('mode')}" + (f" n{ns}" if ns is not None else "")
+
+
 def run_labels(runs: list[RunData]) -> list[str]:
-    """Short labels "mode, delay, seed N", with the run id where they would repeat."""
-    base = [f"{r.summary.get('mode')}, {Path(str(r.summary.get('delay'))).stem}, "
-            f"seed {r.summary.get('seed')}" for r in runs]
+    """Short labels "mode, delay, seed N" (srpt-ekf with its noise set: "srpt-ekf n3, …"),
+    with the run id where they would repeat."""
+    base = [f"{mode_name(r.summary)}, {delay_name(r.summary)}, seed {r.summary.get('seed')}"
+            for r in runs]
     return [f"{b} ({r.run_id})" if base.count(b) > 1 else b
             for b, r in zip(base, runs, strict=True)]
 
@@ -198,7 +234,15 @@ def _region_spans(ax, track: Track) -> None:
                 ha="center", va="bottom", fontsize=9, fontweight="bold")
 
 
-def plot_trajectory(runs: list[RunData], labels: list[str], path: Path) -> None:
+def _styles(runs: list[RunData], colours, linestyles) -> list[tuple]:
+    """(colour, line style) per run: by default a tab10 colour each, solid."""
+    colours = colours or _colours(len(runs))
+    return list(zip(colours, linestyles or ["-"] * len(runs), strict=True))
+
+
+def plot_trajectory(runs: list[RunData], labels: list[str], path: Path, colours=None,
+                    linestyles=None, title: str = "") -> None:
+    """Paths over the map and ΔY along the track (paper Fig. 11)."""
     import matplotlib.pyplot as plt
 
     track = runs[0].track
@@ -213,12 +257,13 @@ def plot_trajectory(runs: list[RunData], labels: list[str], path: Path) -> None:
         x, y, h, _ = track.pose_at(0.5 * (r.s_start_m + r.s_end_m))
         ax.annotate(f"{r.name} μ={r.mu:g}", (x, y), xytext=(-18 * math.sin(h), 18 * math.cos(h)),
                     textcoords="offset points", ha="center", va="center", fontsize=9)
-    for colour, label, run in zip(_colours(len(runs)), labels, runs, strict=True):
+    for (colour, ls), label, run in zip(_styles(runs, colours, linestyles), labels, runs,
+                                        strict=True):
         t = run.traj
-        ax.plot(t["x_m"], t["y_m"], color=colour, lw=1.3, label=label, zorder=2)
+        ax.plot(t["x_m"], t["y_m"], color=colour, ls=ls, lw=1.3, label=label, zorder=2)
         if t["x_m"].size:
             ax.plot(t["x_m"][-1], t["y_m"][-1], "o", color=colour, ms=5, zorder=3)
-        ax_s.plot(t["s_m"], t["dy_m"], color=colour, lw=1.2, label=label)
+        ax_s.plot(t["s_m"], t["dy_m"], color=colour, ls=ls, lw=1.2, label=label)
     ax.plot(track.x_m[0], track.y_m[0], "k>", ms=7, label="start")
     ax.set_aspect("equal", adjustable="datalim")
     ax.margins(0.08)
@@ -231,11 +276,15 @@ def plot_trajectory(runs: list[RunData], labels: list[str], path: Path) -> None:
     ax_s.set(xlabel="s [m]", ylabel="ΔY [m]", xlim=(0, track.length_m))
     ax_s.set_title("cross-track error along the track", pad=16)
     ax_s.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def plot_timeseries(runs: list[RunData], labels: list[str], path: Path) -> None:
+def plot_timeseries(runs: list[RunData], labels: list[str], path: Path, colours=None,
+                    linestyles=None, title: str = "") -> None:
+    """ΔY, V_x, δ, a_y against simulated time (paper Fig. 13)."""
     import matplotlib.pyplot as plt
 
     panels = [("dy_m", "ΔY [m]"), ("speed_mps", "V_x [m/s]"), ("steer_rad", "δ [rad]"),
@@ -245,14 +294,15 @@ def plot_timeseries(runs: list[RunData], labels: list[str], path: Path) -> None:
         panels.append(("est_lat_err_m", "estimate − actual,\nlateral [m]"))
     fig, axes = plt.subplots(len(panels), 1, figsize=(12, 2.5 * len(panels)), sharex=True,
                              layout="constrained")
-    for colour, label, run in zip(_colours(len(runs)), labels, runs, strict=True):
+    for (colour, ls), label, run in zip(_styles(runs, colours, linestyles), labels, runs,
+                                        strict=True):
         t = dict(run.traj)
         if errors[id(run)] is not None:
             t["est_lat_err_m"] = errors[id(run)]
         stop = t["safe_stop"] > 0
         for ax, (col, _) in zip(axes, panels, strict=True):
             if col in t:
-                ax.plot(t["t_s"], t[col], color=colour, lw=1.1, label=label)
+                ax.plot(t["t_s"], t[col], color=colour, ls=ls, lw=1.1, label=label)
             if stop.any():
                 ax.fill_between(t["t_s"], 0, 1, where=stop, color=colour, alpha=0.12,
                                 transform=ax.get_xaxis_transform(), lw=0)
@@ -261,7 +311,7 @@ def plot_timeseries(runs: list[RunData], labels: list[str], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].axhline(0.0, color="k", lw=0.6)
     axes[0].legend(loc="best", fontsize=8)
-    axes[0].set_title("vehicle trajectory against simulated time (shaded: safe stop)")
+    axes[0].set_title(title or "vehicle trajectory against simulated time (shaded: safe stop)")
     axes[-1].set_xlabel("t [s]")
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -307,13 +357,43 @@ def plot_regions(runs: list[RunData], labels: list[str], path: Path) -> None:
     plt.close(fig)
 
 
+def region_bars(ax, runs: list[RunData], labels: list[str], colours,
+                ymax_m: float | None = None) -> None:
+    """Paper Fig. 12 on one axis: per region a group of bars, one per run: max |ΔY| wide and
+    light, RMS ΔY narrow and dark inside it; "×" on the axis where a run did not reach the
+    region. ``ymax_m`` caps the axis; a bar above it is labelled with its value."""
+    regions = runs[0].track.regions
+    x = np.arange(len(regions))
+    width = 0.84 / len(runs)
+    for k, (colour, label, run) in enumerate(zip(colours, labels, runs, strict=True)):
+        reg = run.summary.get("regions", {})
+        vmax = np.array([_num(reg.get(r.name, {}).get("dy_max_m")) for r in regions])
+        vrms = np.array([_num(reg.get(r.name, {}).get("dy_rms_m")) for r in regions])
+        xk = x + (k - (len(runs) - 1) / 2) * width
+        ax.bar(xk, np.nan_to_num(vmax), width * 0.92, color=colour, alpha=0.35, label=label)
+        ax.bar(xk, np.nan_to_num(vrms), width * 0.45, color=colour)
+        for xi, vi in zip(xk, vmax, strict=True):
+            if not math.isfinite(vi):
+                ax.text(xi, 0, "×", ha="center", va="bottom", color=colour, fontsize=9)
+            elif ymax_m is not None and vi > ymax_m:
+                ax.text(xi, 0.98 * ymax_m, f"{vi:.1f}", ha="center", va="top", rotation=90,
+                        fontsize=7, color="k")
+    if ymax_m is not None:
+        ax.set_ylim(0, ymax_m)
+    ax.set_xticks(x, [f"{r.name}\nμ={r.mu:g}" for r in regions])
+    ax.grid(axis="y", alpha=0.3)
+
+
 def _num(v) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
 
 def write_report(run_dirs: list[str | Path], out_dir: str | Path) -> dict[str, Path]:
-    """Figures and ``report.md`` for ``run_dirs`` in ``out_dir``; returns the paths."""
+    """Figures and ``report.md`` for ``run_dirs`` in ``out_dir``; returns the paths (the EKF
+    figures only when an srpt-ekf run is among them)."""
     import matplotlib
+
+    from tools.report_ekf import EKF_FIGURES, has_estimate, plot_ekf_states, plot_ekf_window
 
     matplotlib.use("Agg")
     if not run_dirs:
@@ -326,6 +406,12 @@ def write_report(run_dirs: list[str | Path], out_dir: str | Path) -> dict[str, P
     plot_trajectory(runs, labels, paths["trajectory.png"])
     plot_timeseries(runs, labels, paths["timeseries.png"])
     plot_regions(runs, labels, paths["regions.png"])
+    ekf = [(r, lab) for r, lab in zip(runs, labels, strict=True) if has_estimate(r)]
+    if ekf:
+        ekf_runs, ekf_labels = [r for r, _ in ekf], [lab for _, lab in ekf]
+        paths.update({name: out / name for name in EKF_FIGURES})
+        plot_ekf_states(ekf_runs, ekf_labels, paths["ekf_states.png"])
+        plot_ekf_window(ekf_runs, ekf_labels, paths["ekf_window.png"])
     paths["report.md"] = out / "report.md"
-    paths["report.md"].write_text(markdown(runs, labels, list(FIGURES)))
+    paths["report.md"].write_text(markdown(runs, labels, [p.name for p in paths.values()]))
     return paths
