@@ -104,7 +104,7 @@ def write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None) -> None:
+def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None) -> None:
     """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too)."""
     from common.runtime import run_node, run_virtual_inprocess
     from common.transport import InMemoryBus
@@ -116,7 +116,7 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None) -> None:
 
         bridge = start_bridge(viz, cfg.run_id, load_track(cfg), bus.transport())
     proxy = make_proxy(cfg, bus.transport(), run_dir)
-    vehicle = make_vehicle(cfg, bus.transport(), run_dir, plant)
+    vehicle = make_vehicle(cfg, bus.transport(), run_dir, plant, nmpc)
     operator = make_operator(cfg, bus.transport(), run_dir)
     proxy.start()
     try:
@@ -249,8 +249,11 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float) -> dict:
     return summary
 
 
-def run(cfg: RunConfig, plant=None, viz=None) -> dict:
+def run(cfg: RunConfig, plant=None, viz=None, nmpc=None) -> dict:
     """Prepare, execute and summarise one run; returns the summary.
+
+    ``plant``, ``nmpc``: objects to reuse in-process (a sweep worker keeps one of each);
+    they hold no state between runs.
 
     ``viz`` (:class:`tools.viz.VizOptions`): log the run to Rerun alongside (a bridge
     thread in-process, an ``srpt viz`` process over Zenoh); its cost goes to
@@ -263,7 +266,7 @@ def run(cfg: RunConfig, plant=None, viz=None) -> dict:
         warm_up(cfg)  # compile once here, not inside the nodes' start-up timeout
     t0 = time.perf_counter()
     if cfg.transport == "inprocess":
-        run_inprocess(cfg, run_dir, plant, viz)
+        run_inprocess(cfg, run_dir, plant, viz, nmpc)
     else:
         run_processes(cfg, run_dir, viz=viz)
     return summarize(cfg, run_dir, time.perf_counter() - t0)
