@@ -227,9 +227,15 @@ def _mu_rgb(mu: float, i: int, light: bool = False) -> tuple[float, float, float
     return tuple(g + w * (b - g) for b in blue)
 
 
-def _region_spans(ax, track: Track) -> None:
+def _region_spans_only(ax, track: Track) -> None:
     for i, r in enumerate(track.regions):
         ax.axvspan(r.s_start_m, r.s_end_m, color=_mu_rgb(r.mu, i, light=True), lw=0, zorder=0)
+
+
+def _region_spans(ax, track: Track) -> None:
+    """Regions shaded along an s axis (bluer: lower μ), named above the axis."""
+    _region_spans_only(ax, track)
+    for r in track.regions:
         ax.text(0.5 * (r.s_start_m + r.s_end_m), 1.0, r.name, transform=ax.get_xaxis_transform(),
                 ha="center", va="bottom", fontsize=9, fontweight="bold")
 
@@ -241,8 +247,9 @@ def _styles(runs: list[RunData], colours, linestyles) -> list[tuple]:
 
 
 def plot_trajectory(runs: list[RunData], labels: list[str], path: Path, colours=None,
-                    linestyles=None, title: str = "") -> None:
-    """Paths over the map and ΔY along the track (paper Fig. 11)."""
+                    linestyles=None, title: str = "", dy_lim_m: float | None = None) -> None:
+    """Paths over the map and ΔY along the track (paper Fig. 11); ``dy_lim_m`` clips the ΔY
+    axis to ±dy_lim_m."""
     import matplotlib.pyplot as plt
 
     track = runs[0].track
@@ -274,6 +281,8 @@ def plot_trajectory(runs: list[RunData], labels: list[str], path: Path, colours=
     _region_spans(ax_s, track)
     ax_s.axhline(0.0, color="k", lw=0.6)
     ax_s.set(xlabel="s [m]", ylabel="ΔY [m]", xlim=(0, track.length_m))
+    if dy_lim_m is not None:
+        ax_s.set_ylim(-dy_lim_m, dy_lim_m)
     ax_s.set_title("cross-track error along the track", pad=16)
     ax_s.grid(alpha=0.3)
     if title:
@@ -283,14 +292,18 @@ def plot_trajectory(runs: list[RunData], labels: list[str], path: Path, colours=
 
 
 def plot_timeseries(runs: list[RunData], labels: list[str], path: Path, colours=None,
-                    linestyles=None, title: str = "") -> None:
-    """ΔY, V_x, δ, a_y against simulated time (paper Fig. 13)."""
+                    linestyles=None, title: str = "", x: str = "t_s",
+                    dy_lim_m: float | None = None, estimate_panel: bool = True) -> None:
+    """ΔY, V_x, δ, a_y against simulated time (paper Fig. 13), or against arc length with
+    ``x="s_m"`` (runs at different speeds then line up by manoeuvre, regions shaded);
+    ``dy_lim_m`` clips the ΔY axis to ±dy_lim_m; ``estimate_panel``: the estimate's lateral
+    error as a last panel when a run has one."""
     import matplotlib.pyplot as plt
 
     panels = [("dy_m", "ΔY [m]"), ("speed_mps", "V_x [m/s]"), ("steer_rad", "δ [rad]"),
               ("ay_mps2", "a_y [m/s²]")]
     errors = {id(r): _estimate_error(r.traj) for r in runs}
-    if any(e is not None and np.any(e != 0) for e in errors.values()):
+    if estimate_panel and any(e is not None and np.any(e != 0) for e in errors.values()):
         panels.append(("est_lat_err_m", "estimate − actual,\nlateral [m]"))
     fig, axes = plt.subplots(len(panels), 1, figsize=(12, 2.5 * len(panels)), sharex=True,
                              layout="constrained")
@@ -302,17 +315,24 @@ def plot_timeseries(runs: list[RunData], labels: list[str], path: Path, colours=
         stop = t["safe_stop"] > 0
         for ax, (col, _) in zip(axes, panels, strict=True):
             if col in t:
-                ax.plot(t["t_s"], t[col], color=colour, ls=ls, lw=1.1, label=label)
+                ax.plot(t[x], t[col], color=colour, ls=ls, lw=1.1, label=label)
             if stop.any():
-                ax.fill_between(t["t_s"], 0, 1, where=stop, color=colour, alpha=0.12,
+                ax.fill_between(t[x], 0, 1, where=stop, color=colour, alpha=0.12,
                                 transform=ax.get_xaxis_transform(), lw=0)
-    for ax, (_, name) in zip(axes, panels, strict=True):
+    for i, (ax, (_, name)) in enumerate(zip(axes, panels, strict=True)):
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
+        if x == "s_m":
+            (_region_spans if i == 0 else _region_spans_only)(ax, runs[0].track)
+            ax.set_xlim(0, runs[0].track.length_m)
     axes[0].axhline(0.0, color="k", lw=0.6)
+    if dy_lim_m is not None:
+        axes[0].set_ylim(-dy_lim_m, dy_lim_m)
     axes[0].legend(loc="best", fontsize=8)
-    axes[0].set_title(title or "vehicle trajectory against simulated time (shaded: safe stop)")
-    axes[-1].set_xlabel("t [s]")
+    against = "arc length" if x == "s_m" else "simulated time"
+    axes[0].set_title(title or f"vehicle trajectory against {against} (shaded: safe stop)",
+                      pad=16 if x == "s_m" else 6)
+    axes[-1].set_xlabel("s [m]" if x == "s_m" else "t [s]")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -376,8 +396,9 @@ def region_bars(ax, runs: list[RunData], labels: list[str], colours,
             if not math.isfinite(vi):
                 ax.text(xi, 0, "×", ha="center", va="bottom", color=colour, fontsize=9)
             elif ymax_m is not None and vi > ymax_m:
-                ax.text(xi, 0.98 * ymax_m, f"{vi:.1f}", ha="center", va="top", rotation=90,
-                        fontsize=7, color="k")
+                ax.text(xi, 0.98 * ymax_m, f"{vi:.2f} ↑", ha="center", va="top", rotation=90,
+                        fontsize=8, color="k", zorder=5,
+                        bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 1})
     if ymax_m is not None:
         ax.set_ylim(0, ymax_m)
     ax.set_xticks(x, [f"{r.name}\nμ={r.mu:g}" for r in regions])
