@@ -412,19 +412,21 @@ def load_runs(run_dirs) -> tuple[list, list[tuple[str, str]]]:
     return sorted(runs, key=_order), missing
 
 
-def write_experiment_report(run_dirs, out_dir) -> dict[str, Path]:
+def write_experiment_report(run_dirs, out_dir, failed=()) -> dict[str, Path]:
     """``results.csv``, ``results.md`` and the figures of the paper's experiment in
     ``out_dir``, from the run folders ``run_dirs`` alone; returns name → path.
 
     This is what ``srpt experiment paper`` calls on the folders of the sweep's finished
-    runs. A folder that cannot be read (missing, no trajectory) is listed in ``results.md``
-    with the reason; one without ``summary.json`` (killed) is reported from its
-    trajectory and marked. ValueError when no folder can be read.
+    runs, with ``failed`` = (point, error) of the points that failed (listed in
+    ``results.md``). A folder that cannot be read (missing, no trajectory) is listed there
+    with the reason; one without ``summary.json`` (killed) is reported from its trajectory
+    and marked. ValueError when no folder can be read.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     runs, missing = load_runs(run_dirs)
+    missing += [(str(name), f"run failed: {error}") for name, error in failed]
     if not runs:
         why = "; ".join(f"{d}: {m}" for d, m in missing) or "no run folders given"
         raise ValueError(f"no run folder could be read: {why}")
