@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "tools.cmd_bench",
     "tools.cmd_viz",
     "tools.cmd_report",
+    "tools.cmd_sweep",
     "tools.cmd_experiment",
 )
 

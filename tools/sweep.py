@@ -497,6 +497,7 @@ def write_manifest(spec: SweepSpec, points: list[Point], out: Path) -> None:
     """``sweep.json``: the spec's name, swept keys, selection and points (for reports)."""
     doc = {"name": spec.name, "description": spec.description, "source": spec.source,
            "swept_keys": list(spec.swept_keys), "setting_keys": list(spec.setting_keys),
+           "axes": [list(a) for a in spec.axes],
            "select": ({"by": spec.select.by, "minimise": list(spec.select.minimise)}
                       if spec.select else None),
            "points": [{"point_id": p.point_id, "settings": p.settings} for p in points]}

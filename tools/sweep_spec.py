@@ -137,6 +137,21 @@ class SweepSpec:
         return tuple(keys) + ("seed",)
 
     @property
+    def axes(self) -> tuple[tuple[str, ...], ...]:
+        """The keys of each axis (a case list or a zip moves its keys together)."""
+        out: list[tuple[str, ...]] = []
+        if self.cases:
+            keys: list[str] = []
+            for case in self.cases:
+                keys += [k for k in case if k not in keys]
+            out.append(tuple(keys))
+        out += [tuple(rows[0]) for _, rows in self.zips]
+        out += [(k,) for k, _ in self.grid]
+        if self.random:
+            out += [(k,) for k, _, _ in self.random.dists]
+        return tuple(out) + (("seed",),)
+
+    @property
     def setting_keys(self) -> tuple[str, ...]:
         """Every key a point of this spec sets: the base's, then the swept ones."""
         keys = [k for k in ("mode", "noise_set", "delay") if k not in self.swept_keys]
