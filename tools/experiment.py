@@ -34,6 +34,19 @@ from pathlib import Path
 
 import numpy as np
 
+from tools.report import (
+    delay_name,
+    fmt,
+    load_run,
+    md_table,
+    mode_name,
+    noise_set_of,
+    plot_timeseries,
+    plot_trajectory,
+    region_bars,
+)
+from tools.report_ekf import HIGHLIGHT, has_estimate, plot_ekf_states, plot_ekf_window
+
 
 @dataclass(frozen=True)
 class ExperimentCase:
@@ -89,8 +102,8 @@ EXPERIMENT_FIGURES = {
     "exp_trajectory.png": "paths over the map and ΔY along the track: lad and srpt-actual "
                           "without delay (dashed) and with the paper's delay (solid), and "
                           "srpt-ekf with the worst noise set under delay (paper Fig. 11)",
-    "exp_timeseries.png": "ΔY, V_x, δ, a_y and the estimate's lateral error against time, "
-                          "the same runs (paper Fig. 13)",
+    "exp_timeseries.png": "ΔY, V_x, δ, a_y along the track (arc length, so that runs at "
+                          "different speeds line up), the same runs (paper Fig. 13)",
     "exp_regions.png": "region-wise max |ΔY| (wide, light) and RMS ΔY (narrow, dark) of every "
                        "run, one panel per delay (paper Fig. 12)",
     "exp_ekf_states.png": "EKF estimate against the actual β, ψ̇, F_yF, F_yR, noise sets 1–5 "
@@ -103,8 +116,6 @@ EXPERIMENT_FIGURES = {
 
 def case_key(summary: dict) -> tuple:
     """(mode, noise set, delay, seed) of a run, comparable with :class:`ExperimentCase`."""
-    from tools.report import delay_name, noise_set_of
-
     return (summary.get("mode"), noise_set_of(summary), delay_name(summary),
             summary.get("seed"))
 
@@ -119,8 +130,6 @@ def _order(run) -> tuple:
 def experiment_labels(runs: list) -> list[str]:
     """"mode, delay" ("srpt-ekf n3, paper"), with the seed when the runs' seeds differ and
     the run id where labels would still repeat."""
-    from tools.report import delay_name, mode_name
-
     seeds = {r.summary.get("seed") for r in runs}
     base = [f"{mode_name(r.summary)}, {delay_name(r.summary)}"
             + (f", seed {r.summary.get('seed')}" if len(seeds) > 1 else "") for r in runs]
@@ -156,8 +165,6 @@ def result_row(run, label: str) -> dict[str, object]:
 
 
 def _highlight(track) -> list[str]:
-    from tools.report_ekf import HIGHLIGHT
-
     return [r.name for r in track.regions if r.name in HIGHLIGHT]
 
 
@@ -191,8 +198,6 @@ def _spread(values: list[float]) -> str:
 def observations(rows: list[dict], regions: list[str]) -> list[str]:
     """Tables of the numbers behind the paper's Observations I–III, computed from the rows
     (no verdicts: the reader compares)."""
-    from tools.report import _table, fmt
-
     out: list[str] = []
     srpt = [r for r in rows if r["mode"] in ("srpt-actual", "srpt-ekf")]
     delays = [d for d in DELAY_ORDER if any(r["delay"] == d for r in srpt)]
@@ -212,7 +217,7 @@ def observations(rows: list[dict], regions: list[str]) -> list[str]:
         out += ["### Observation I: SRPT's ΔY across noise sets", "",
                 "Spread over the SRPT runs (srpt-actual and srpt-ekf, runs per delay: "
                 + ", ".join(f"{d} {k}" for d, k in n.items()) + ").", "",
-                _table(header, body), ""]
+                md_table(header, body), ""]
     focus = [g for g in ("C", "G", "H") if g in regions]
     if focus:
         header = ["run"] + [f"{g}: max abs(ΔY) [m]" for g in focus] + \
@@ -220,7 +225,7 @@ def observations(rows: list[dict], regions: list[str]) -> list[str]:
         body = [[r["run"]] + [fmt(r[f"{g}_dy_max_m"]) for g in focus]
                 + [fmt(r[f"{g}_dy_rms_m"]) for g in focus] for r in rows]
         out += ["### Observations II and III: regions C, H (steering-limited) and G (μ = 0.33)",
-                "", _table(header, body), ""]
+                "", md_table(header, body), ""]
     return out
 
 
@@ -229,8 +234,6 @@ def markdown(rows: list[dict], regions: list[str], highlight: list[str],
              figures: list[str]) -> str:
     """``results.md``: the table split by topic (one row per run in each), the numbers
     behind Observations I–III, what is missing, the figures."""
-    from tools.report import _table, fmt
-
     def cells(row, keys, digits=3):
         return [fmt(row[k], digits) for k in keys]
 
@@ -244,11 +247,11 @@ def markdown(rows: list[dict], regions: list[str], highlight: list[str],
                fmt(r["safe_stops"])] for r in rows]
     parts = ["# Paper experiment: results", "",
              "Runs of the paper's grid (§5; `tools/experiment.py`), from their run folders.",
-             "", "## Runs", "", _table(runs_h, runs_b), ""]
+             "", "## Runs", "", md_table(runs_h, runs_b), ""]
     for key, title, digits in (("dy_max_m", "max abs(ΔY) per region [m]", 3),
                                ("dy_rms_m", "RMS ΔY per region [m]", 3),
                                ("v_mean_mps", "mean speed per region [m/s]", 2)):
-        parts += [f"## {title}", "", _table(
+        parts += [f"## {title}", "", md_table(
             ["run", *regions], [[r["run"], *cells(r, [f"{g}_{key}" for g in regions], digits)]
                                 for r in rows]), ""]
     ekf = [r for r in rows if r["mode"] == "srpt-ekf"]
@@ -257,12 +260,12 @@ def markdown(rows: list[dict], regions: list[str], highlight: list[str],
                  "max Δy [m]", "max Δψ [deg]")
         suffixes = [n for n, _ in EKF_KEYS]
         digits = (3, 4, 3, 3, 3)
-        parts += ["## State estimate (EKF runs), lap", "", _table(
+        parts += ["## State estimate (EKF runs), lap", "", md_table(
             ["run", *names, "resets"],
             [[r["run"], *[fmt(r[f"ekf_{k}"], d) for k, d in zip(suffixes, digits, strict=True)],
               fmt(r["ekf_resets"])] for r in ekf]), ""]
         for region in highlight:
-            parts += [f"## State estimate (EKF runs), region {region}", "", _table(
+            parts += [f"## State estimate (EKF runs), region {region}", "", md_table(
                 ["run", *names],
                 [[r["run"], *[fmt(r[f"ekf_{region}_{k}"], d)
                               for k, d in zip(suffixes, digits, strict=True)]] for r in ekf]),
@@ -304,8 +307,6 @@ def fig11_runs(runs: list) -> list:
 def ekf_figure_runs(runs: list) -> list:
     """Runs for Figs. 14–16: the srpt-ekf runs under the paper's delay, by noise set (those
     without delay if there are none with it; else any delay's)."""
-    from tools.report_ekf import has_estimate
-
     ekf = [r for r in runs if has_estimate(r)]
     for delay in DELAY_ORDER[::-1]:
         sel = [r for r in ekf if case_key(r.summary)[2] == delay]
@@ -335,10 +336,9 @@ def plot_experiment_regions(runs: list, labels: list[str], path: Path) -> None:
     """Fig. 12: one panel per delay, every run's region bars in its mode's colour."""
     import matplotlib.pyplot as plt
 
-    from tools.report import region_bars
-
     delays = sorted({case_key(r.summary)[2] for r in runs},
                     key=lambda d: (DELAY_ORDER.index(d) if d in DELAY_ORDER else 9, d))
+
     def peaks(sel):
         v = [x.get("dy_max_m") for r in sel for x in r.summary.get("regions", {}).values()]
         return np.array([x for x in v if isinstance(x, int | float) and math.isfinite(x)])
@@ -367,9 +367,6 @@ def plot_experiment_regions(runs: list, labels: list[str], path: Path) -> None:
 
 def write_figures(runs: list, labels: list[str], out: Path) -> dict[str, Path]:
     """The experiment's figures (:data:`EXPERIMENT_FIGURES`) that the runs allow."""
-    from tools.report import plot_timeseries, plot_trajectory
-    from tools.report_ekf import plot_ekf_states, plot_ekf_window
-
     lab = dict(zip(map(id, runs), labels, strict=True))
     paths: dict[str, Path] = {}
     sel = fig11_runs(runs)
@@ -401,8 +398,6 @@ def write_figures(runs: list, labels: list[str], out: Path) -> dict[str, Path]:
 # --- entry point ----------------------------------------------------------------------
 def load_runs(run_dirs) -> tuple[list, list[tuple[str, str]]]:
     """The readable run folders (grid order) and (folder, reason) of those that are not."""
-    from tools.report import load_run
-
     runs, missing = [], []
     for d in run_dirs:
         try:

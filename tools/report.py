@@ -160,7 +160,7 @@ def fmt(v, digits: int = 3) -> str:
     return f"{v:.{digits}f}"
 
 
-def _table(header: list[str], rows: list[list[str]]) -> str:
+def md_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
@@ -192,8 +192,8 @@ def markdown(runs: list[RunData], labels: list[str], figures: list[str]) -> str:
     notes = [f"- {lab}: `{r.run_dir}`" + ("" if r.from_summary else
                                           " (no summary.json: numbers from vehicle_traj.csv)")
              for lab, r in zip(labels, runs, strict=True)]
-    parts = ["# Run report", "", *notes, "", "## Runs", "", _table(header, rows), "",
-             f"## Region-wise ΔY ({track.name})", "", _table(reg_header, reg_rows), ""]
+    parts = ["# Run report", "", *notes, "", "## Runs", "", md_table(header, rows), "",
+             f"## Region-wise ΔY ({track.name})", "", md_table(reg_header, reg_rows), ""]
     ekf_rows = [[label, fmt(e.get("noise_set")), fmt(e.get("beta_err_max_deg")),
                  fmt(e.get("yawrate_err_max_radps"), 4),
                  fmt(e.get("window_0p3s", {}).get("dx_max_m")),
@@ -202,7 +202,7 @@ def markdown(runs: list[RunData], labels: list[str], figures: list[str]) -> str:
                 for label, r in zip(labels, runs, strict=True)
                 if isinstance(e := r.summary.get("ekf"), dict)]
     if ekf_rows:
-        parts += ["## State estimate (EKF runs)", "", _table(
+        parts += ["## State estimate (EKF runs)", "", md_table(
             ["run", "noise set", "max β error [deg]", "max yaw-rate error [rad/s]",
              "0.3 s window: max Δx [m]", "max Δy [m]", "max Δψ [deg]", "resets"], ekf_rows),
             ""]
@@ -212,7 +212,7 @@ def markdown(runs: list[RunData], labels: list[str], figures: list[str]) -> str:
 
 
 # --- figures --------------------------------------------------------------------------
-def _colours(n: int):
+def run_colours(n: int):
     import matplotlib.pyplot as plt
 
     cmap = plt.get_cmap("tab10")
@@ -227,22 +227,18 @@ def _mu_rgb(mu: float, i: int, light: bool = False) -> tuple[float, float, float
     return tuple(g + w * (b - g) for b in blue)
 
 
-def _region_spans_only(ax, track: Track) -> None:
+def region_spans(ax, track: Track, names: bool = True) -> None:
+    """Regions shaded along an s axis (bluer: lower μ), named above the axis."""
     for i, r in enumerate(track.regions):
         ax.axvspan(r.s_start_m, r.s_end_m, color=_mu_rgb(r.mu, i, light=True), lw=0, zorder=0)
-
-
-def _region_spans(ax, track: Track) -> None:
-    """Regions shaded along an s axis (bluer: lower μ), named above the axis."""
-    _region_spans_only(ax, track)
-    for r in track.regions:
+    for r in track.regions if names else ():
         ax.text(0.5 * (r.s_start_m + r.s_end_m), 1.0, r.name, transform=ax.get_xaxis_transform(),
                 ha="center", va="bottom", fontsize=9, fontweight="bold")
 
 
 def _styles(runs: list[RunData], colours, linestyles) -> list[tuple]:
     """(colour, line style) per run: by default a tab10 colour each, solid."""
-    colours = colours or _colours(len(runs))
+    colours = colours or run_colours(len(runs))
     return list(zip(colours, linestyles or ["-"] * len(runs), strict=True))
 
 
@@ -278,7 +274,7 @@ def plot_trajectory(runs: list[RunData], labels: list[str], path: Path, colours=
            title=f"paths over {track.name} (dot: end; blue, wider road: lower μ)")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    _region_spans(ax_s, track)
+    region_spans(ax_s, track)
     ax_s.axhline(0.0, color="k", lw=0.6)
     ax_s.set(xlabel="s [m]", ylabel="ΔY [m]", xlim=(0, track.length_m))
     if dy_lim_m is not None:
@@ -323,7 +319,7 @@ def plot_timeseries(runs: list[RunData], labels: list[str], path: Path, colours=
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
         if x == "s_m":
-            (_region_spans if i == 0 else _region_spans_only)(ax, runs[0].track)
+            region_spans(ax, runs[0].track, names=i == 0)
             ax.set_xlim(0, runs[0].track.length_m)
     axes[0].axhline(0.0, color="k", lw=0.6)
     if dy_lim_m is not None:
@@ -356,7 +352,7 @@ def plot_regions(runs: list[RunData], labels: list[str], path: Path) -> None:
     for ax, key, title in zip(axes, ("dy_max_m", "dy_rms_m"),
                               ("max |ΔY| per region [m] (–: region not reached)",
                                "RMS ΔY per region [m]"), strict=True):
-        for k, (colour, label, run) in enumerate(zip(_colours(len(runs)), labels, runs,
+        for k, (colour, label, run) in enumerate(zip(run_colours(len(runs)), labels, runs,
                                                      strict=True)):
             reg = run.summary.get("regions", {})
             v = np.array([_num(reg.get(n, {}).get(key)) for n in names])

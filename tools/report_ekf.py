@@ -20,6 +20,7 @@ import numpy as np
 
 from common.metrics import window_errors
 from common.track import Track
+from tools.report import region_spans, run_colours
 
 WINDOW_S = 0.3
 """Window of the relative-pose errors, s: the paper's maximum round trip (Figs. 15–16)."""
@@ -120,14 +121,12 @@ def _draw(ax, s, v, span, **kw) -> bool:
 
 
 def _finish_columns(axes, track: Track, cols, ylabels: list[str], drawn) -> None:
-    from tools.report import _region_spans
-
     for j, (title, span) in enumerate(cols):
         for i, ylabel in enumerate(ylabels):
             ax = axes[i, j]
             ax.grid(alpha=0.3)
             if span is None:
-                _region_spans(ax, track)
+                region_spans(ax, track)
                 ax.set_xlim(0, track.length_m)
             else:
                 ax.set_xlim(*span)
@@ -166,9 +165,7 @@ def plot_ekf_states(runs, labels: list[str], path: Path, colours=None) -> None:
     the track; the whole lap and zooms into :data:`HIGHLIGHT`."""
     import matplotlib.pyplot as plt
 
-    from tools.report import _colours
-
-    colours = colours or _colours(len(runs))
+    colours = colours or run_colours(len(runs))
     track = runs[0].track
     cols = _columns(track)
     fig, axes = plt.subplots(len(STATES), len(cols), figsize=(18, 11), squeeze=False,
@@ -195,9 +192,7 @@ def plot_ekf_window(runs, labels: list[str], path: Path, colours=None) -> None:
     lap and in :data:`HIGHLIGHT` (Fig. 16)."""
     import matplotlib.pyplot as plt
 
-    from tools.report import _colours
-
-    colours = colours or _colours(len(runs))
+    colours = colours or run_colours(len(runs))
     track = runs[0].track
     cols = [("0.3 s relative pose, whole lap (Fig. 15)", None)] + [
         (f"error (estimate − actual): {t}" if span is None else f"error in {t}", span)
