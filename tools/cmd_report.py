@@ -3,8 +3,10 @@
 Works from the run folders alone (``summary.json``, ``vehicle_traj.csv``, ``config.toml``):
 no Rerun, no re-run. Several runs are compared side by side: paths over the map, ΔY
 along the track, ΔY/V_x/δ/a_y against time, region-wise max |ΔY| and RMS ΔY bars, and
-``report.md`` with a row per run and the region table. Output: ``--out DIR``, by default
-``RUN_DIR/report`` for one run and ``./report`` for several.
+``report.md`` with a row per run and the region table; EKF runs also get
+``ekf_states.png`` (estimated against actual β, ψ̇, F_yF, F_yR) and ``ekf_window.png``
+(0.3 s relative-pose window errors), zoomed into regions F and H. Output: ``--out DIR``,
+by default ``RUN_DIR/report`` for one run and ``./report`` for several.
 """
 
 from __future__ import annotations
