@@ -355,7 +355,9 @@ def make_local_cluster(workers: int | None = None):
     """A LocalCluster of ``workers`` (default: cores) single-threaded worker processes.
 
     Its scheduler has ``allowed-failures = 0``: a worker death fails the task at once and
-    :func:`run_sweep` retries it once itself.
+    :func:`run_sweep` retries it once itself; and ``worker-saturation = 1``: a worker holds
+    only the point it runs (a death then fails that point alone, not one queued behind it;
+    points last seconds, so there is nothing to gain from queueing on the worker).
     """
     import logging
 
@@ -363,7 +365,8 @@ def make_local_cluster(workers: int | None = None):
     from distributed import LocalCluster
 
     n = workers or os.cpu_count() or 1
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.scheduler.worker-saturation": 1.0}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                             dashboard_address=None, silence_logs=logging.ERROR)
 

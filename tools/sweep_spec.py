@@ -230,7 +230,7 @@ def parse_spec(d: Mapping[str, Any], base_dir: str | Path = ".", default_name: s
     zips = tuple(_zip(n, t) for n, t in _table(d.get("zip", {}), "zip").items())
     grid = tuple((k, _values(v, f"grid.{k}"))
                  for k, v in _flatten(_table(d.get("grid", {}), "grid"), "",
-                                      _is_range).items())
+                                      _range_like).items())
     random = _random(d["random"]) if "random" in d else None
     seeds = tuple(_values(d.get("seeds", [1]), "seeds"))
     for s in seeds:
@@ -277,6 +277,11 @@ def _table(v, key: str) -> dict:
 
 def _is_range(v) -> bool:
     return isinstance(v, Mapping) and set(v) == RANGE_KEYS
+
+
+def _range_like(v) -> bool:
+    """A leaf of [grid] or [zip.*]: a range, or a table that tries to be one."""
+    return isinstance(v, Mapping) and bool(RANGE_KEYS & set(v))
 
 
 def _flatten(d: Mapping, prefix: str, is_leaf) -> dict[str, Any]:
@@ -350,7 +355,7 @@ def _values(v, key: str) -> tuple:
 
 
 def _zip(name: str, t) -> tuple[str, tuple[dict[str, Any], ...]]:
-    flat = _flatten(_table(t, f"zip.{name}"), "", _is_range)
+    flat = _flatten(_table(t, f"zip.{name}"), "", _range_like)
     if not flat:
         raise ValueError(f"zip.{name} is empty")
     cols = {k: _values(v, f"zip.{name}.{k}") for k, v in flat.items()}
