@@ -224,7 +224,7 @@ def observations(rows: list[dict], regions: list[str]) -> list[str]:
             [f"{g}: RMS ΔY [m]" for g in focus]
         body = [[r["run"]] + [fmt(r[f"{g}_dy_max_m"]) for g in focus]
                 + [fmt(r[f"{g}_dy_rms_m"]) for g in focus] for r in rows]
-        out += ["### Observations II and III: regions C, H (steering-limited) and G (μ = 0.33)",
+        out += ["### Observations II and III: regions C, H (steering-limited) and G (lowest μ)",
                 "", md_table(header, body), ""]
     return out
 
