@@ -303,7 +303,7 @@ def test_sweep_report_plots_and_tables(serial, tmp_path):
     import matplotlib.image as mpimg
 
     img = mpimg.imread(paths["downlink.delay.loc_s.png"])
-    assert img.shape[0] > 400 and img.shape[1] > 600  # region A and the whole run
+    assert img.shape[0] > 400 and img.shape[1] > 400  # one column: the whole run
     md = paths["report.md"].read_text()
     assert "| lad |" in md and "first exceeding" in md
 
