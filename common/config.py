@@ -45,8 +45,8 @@ class VehicleNodeConfig:
     """Arc length at which the run ends, m; 0 = the end of the track."""
     telemetry_rate_hz: float = 10.0
     """Rate of telemetry samples on the side channel, Hz (0 = none)."""
-    nmpc_qp_solver: str = "hpipm"
-    """SRPT: the NMPC's QP solver (hpipm, osqp or qrqp)."""
+    nmpc_qp_solver: str = "daqp"
+    """SRPT: the NMPC's QP solver (daqp or qpoases; see vehicle_side.nmpc)."""
     off_course_m: float = 8.0
     """End the run (not completed) when |ΔY| exceeds this, m: the car has left the road
     and the projection onto the centre line no longer means anything; 0 = never."""

@@ -8,7 +8,7 @@ force curves use the paper's cornering stiffness (Table ``vehicleParameters``) a
 μ m_axle g as peak, the same shape factor as the plant's tyres (:mod:`vehicle_side.tyre`).
 
 Optimal control problem, horizon ``horizon_s`` = 1 s in ``n_steps`` = 20 intervals, RK4 with
-``substeps`` per interval, multiple shooting::
+``substeps`` per interval::
 
     min  Σ_k (v_k − V_ref)²/σ_v² + δ̇_k²/σ_δ̇² + a_k²/σ_a² + e_lat,k²/σ_path²   (each / N)
          + e_lon,N²/σ_lon² + e_lat,N²/σ_lat² + e_ψ,N²/σ_ψ²
@@ -24,16 +24,25 @@ error a heading error builds up grows with speed, so a slower plan pays less (th
 speed modulation the paper reports in the slalom, region H).
 
 Solver: one real-time iteration (Gauss–Newton SQP step, [1]) per call from the previous
-solution shifted by the call period (warm start). The linearisation is one CasADi Function
-compiled to C (:mod:`common.casadi_cache`), the QP goes to CasADi's ``conic`` (HPIPM by
-default, OSQP or qrqp selectable). Every QP status is checked: on a failure (or a non-finite
-result) the controller returns the previous plan, shifted — the fallback — and after
-``max_failures`` consecutive failures it reports ``"stop"`` so the vehicle stops safely.
+solution shifted by the call period (warm start). The QP is condensed onto the 2N inputs
+(:func:`condensed_linearisation`: single shooting, the state sensitivities propagated
+stage by stage) and solved by a dense active-set solver, DAQP [2] by default (qpOASES
+selectable), through CasADi's ``conic``; linearisation and QP form one CasADi Function
+called through ``Function.buffer()`` (no DM conversions), the linearisation compiled to
+C and cached (:mod:`common.casadi_cache`). Measured on this machine: 0.26 ms median per
+solve against 1.0 ms for the multiple-shooting formulation with HPIPM, whose PyPI build
+runs BLASFEO's generic target (~50 µs per interior-point iteration). Every solve is
+checked by its KKT conditions (the solver's status is not available through a buffer
+call, :meth:`Nmpc._accept`): on a failure (or a non-finite result) the controller
+returns the previous plan, shifted — the fallback — and after ``max_failures``
+consecutive failures it reports ``"stop"`` so the vehicle stops safely.
 
 References
 ----------
 .. [1] M. Diehl, H. G. Bock, J. P. Schlöder, "A real-time iteration scheme for nonlinear
    optimization in optimal feedback control", SIAM J. Control Optim. 43(5), 2005.
+.. [2] D. Arnström, A. Bemporad, D. Axehill, "A dual active-set solver for embedded
+   quadratic programming using recursive LDLᵀ updates", IEEE TAC 67(8), 2022.
 """
 
 from __future__ import annotations
@@ -68,6 +77,12 @@ class NS(IntEnum):
 
 NX, NU = 7, 2
 
+QP_OPTIONS = {
+    "daqp": {},
+    "qpoases": {"printLevel": "none"},
+}
+"""CasADi ``conic`` plugins for the condensed QP (dense, NU·N variables) and their options."""
+
 
 @dataclass(frozen=True)
 class NmpcParams:
@@ -96,9 +111,11 @@ class NmpcParams:
     accel_max_mps2: float = 1.0
     steer_max_rad: float = math.radians(35.0)
     regularization: float = 1e-4
-    """Levenberg–Marquardt term added to the Gauss–Newton Hessian."""
-    qp_solver: str = "hpipm"
-    """CasADi conic plugin: hpipm (default), osqp or qrqp."""
+    """Levenberg–Marquardt term added to the Gauss–Newton Hessian (the input weights
+    already make it positive definite; this keeps it well conditioned when σ's grow)."""
+    qp_solver: str = "daqp"
+    """CasADi conic plugin for the condensed QP (:data:`QP_OPTIONS`): daqp (default)
+    or qpoases."""
     max_failures: int = 5
     """Consecutive failed solves after which the controller asks for a safe stop."""
 
@@ -114,8 +131,9 @@ class NmpcParams:
             raise ValueError("NmpcParams: n_steps ≥ 2, substeps ≥ 1, max_failures ≥ 1")
         if not self.accel_min_mps2 < 0:
             raise ValueError("NmpcParams.accel_min_mps2 must be negative")
-        if self.qp_solver not in ("hpipm", "osqp", "qrqp"):
-            raise ValueError(f"NmpcParams.qp_solver {self.qp_solver!r}: hpipm, osqp or qrqp")
+        if self.qp_solver not in QP_OPTIONS:
+            raise ValueError(f"NmpcParams.qp_solver {self.qp_solver!r}: one of "
+                             f"{list(QP_OPTIONS)}")
 
     @property
     def dt_s(self) -> float:
@@ -168,6 +186,78 @@ def discrete_model(vp: VehicleParams, p: NmpcParams) -> ca.Function:
     return ca.Function("nmpc_F", [z, w], [zk])
 
 
+def condensed_linearisation(vp: VehicleParams, p: NmpcParams) -> ca.Function:
+    """``lin(U, P) -> (H, g, C, c, cost, Z, S)``: the Gauss–Newton QP of one RTI, condensed.
+
+    ``U`` = [δ̇_0, a_0, …, δ̇_{N−1}, a_{N−1}], ``P`` = [x̂ (NX), x_ref, y_ref, ψ_ref, V_ref].
+    The states are simulated from x̂ (single shooting); their sensitivities S_k = ∂x_k/∂U
+    are propagated stage by stage, S_{k+1} = A_k S_k + B_k E_k with the interval's Jacobians
+    A_k, B_k, so that the QP in ΔU alone is formed without expanding the whole horizon
+    symbolically (that would be 40 forward sweeps through 80 RK4 steps). Outputs: the dense
+    Hessian ``H`` = JᵀJ + λI and gradient ``g`` = JᵀR of the least-squares cost, the state
+    constraint rows ``C`` = ∂c/∂U and values ``c`` = [δ_1, v_x,1, …, δ_N, v_x,N], the cost
+    RᵀR, the simulated states ``Z`` (NX × N+1, x̂ first) and ``S`` (NX·N × NU·N: S_1 … S_N
+    stacked) for the linear prediction of the plan after the step.
+    """
+    N, nu = p.n_steps, NU * p.n_steps
+    F = discrete_model(vp, p)
+    xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    x1 = F(xs, us)
+    interval = ca.Function("nmpc_interval", [xs, us],
+                           [x1, ca.jacobian(x1, xs), ca.jacobian(x1, us)])
+    ps = ca.SX.sym("P", NX + 4)
+    xr, yr, pr, vref = ps[NX], ps[NX + 1], ps[NX + 2], ps[NX + 3]
+    cr, sr = ca.cos(pr), ca.sin(pr)
+    scale = 1.0 / math.sqrt(N)  # stage terms averaged over the horizon
+    e_lon = cr * (xs[NS.X] - xr) + sr * (xs[NS.Y] - yr)
+    e_lat = -sr * (xs[NS.X] - xr) + cr * (xs[NS.Y] - yr)
+    r_stage = ca.vertcat(scale * (xs[NS.VX] - vref) / p.sigma_speed_mps,
+                         scale * e_lat / p.sigma_path_m)
+    r_term = ca.vertcat(e_lon / p.sigma_lon_m, e_lat / p.sigma_lat_m,
+                        (xs[NS.YAW] - pr) / p.sigma_yaw_rad)
+    stage_res = ca.Function("nmpc_r_stage", [xs, ps], [r_stage, ca.jacobian(r_stage, xs)])
+    term_res = ca.Function("nmpc_r_term", [xs, ps], [r_term, ca.jacobian(r_term, xs)])
+    # input effort residuals are linear: w_u ⊙ U
+    w_u = np.tile([scale / p.sigma_steer_rate_radps, scale / p.sigma_accel_mps2], N)
+
+    U, P = ca.MX.sym("U", nu), ca.MX.sym("P", NX + 4)
+    x, S = P[:NX], ca.MX(NX, nu)
+    res, jac, cons, cons_jac, states, sens = [], [], [], [], [x], []
+    for k in range(N):
+        x, A, B = interval(x, U[k * NU:(k + 1) * NU])
+        S = ca.mtimes(A, S)
+        S = ca.horzcat(S[:, :k * NU], S[:, k * NU:(k + 1) * NU] + B, S[:, (k + 1) * NU:])
+        r, Jx = stage_res(x, P)
+        res.append(r)
+        jac.append(ca.mtimes(Jx, S))
+        cons.append(ca.vertcat(x[NS.STEER], x[NS.VX]))
+        cons_jac.append(S[[NS.STEER, NS.VX], :])
+        states.append(x)
+        sens.append(S)
+    r, Jx = term_res(x, P)
+    res.append(r)
+    jac.append(ca.mtimes(Jx, S))
+    R, J = ca.vertcat(*res), ca.vertcat(*jac)
+    H = ca.mtimes(J.T, J) + ca.diag(w_u ** 2 + p.regularization)
+    g = ca.mtimes(J.T, R) + w_u ** 2 * U
+    cost = ca.dot(R, R) + ca.dot(w_u * U, w_u * U)
+    return ca.Function("nmpc_lin", [U, P],
+                       [ca.densify(H), ca.densify(g), ca.densify(ca.vertcat(*cons_jac)),
+                        ca.vertcat(*cons), cost, ca.horzcat(*states),
+                        ca.densify(ca.vertcat(*sens))],
+                       ["U", "P"], ["H", "g", "C", "c", "cost", "Z", "S"])
+
+
+def _shift_columns(m: np.ndarray, steps: float) -> np.ndarray:
+    """Rows of ``m`` sampled on a uniform grid, read ``steps`` samples later (linear
+    interpolation, the last column held)."""
+    n = m.shape[1]
+    q = np.minimum(np.arange(n) + steps, n - 1)
+    i = np.minimum(np.floor(q).astype(int), n - 2)
+    f = q - i
+    return m[:, i] * (1.0 - f) + m[:, i + 1] * f
+
+
 @dataclass(frozen=True)
 class NmpcState:
     """Warm start and failure count, passed in and returned (the controller is pure)."""
@@ -201,119 +291,65 @@ class Nmpc:
     # -- construction ----------------------------------------------------------------------
     def _build(self) -> None:
         p, N = self.p, self.N
-        F = discrete_model(self.vp, p)
-        nv = N * (NX + NU)
-        # order u0, x1, u1, x2, …, u_{N-1}, x_N: the measured x0 is a parameter, not a
-        # variable (the OCP structure HPIPM solves by Riccati recursion; nx_0 = 0)
-        V = ca.SX.sym("V", nv)
-        P = ca.SX.sym("P", NX + 4)  # x0, reference (x, y, ψ), v_ref
-
-        def xk(k):
-            if k == 0:
-                return P[:NX]
-            base = (k - 1) * (NX + NU) + NU
-            return V[base: base + NX]
-
-        def uk(k):
-            base = k * (NX + NU)
-            return V[base: base + NU]
-
-        xr, yr, pr, vref = P[NX], P[NX + 1], P[NX + 2], P[NX + 3]
-        cr, sr = ca.cos(pr), ca.sin(pr)
-        defects, res = [], []
-        scale = 1.0 / math.sqrt(N)
-        for k in range(N):
-            defects.append(F(xk(k), uk(k)) - xk(k + 1))
-            z1 = xk(k + 1)
-            e_lat = -sr * (z1[NS.X] - xr) + cr * (z1[NS.Y] - yr)
-            res += [scale * (z1[NS.VX] - vref) / p.sigma_speed_mps,
-                    scale * uk(k)[0] / p.sigma_steer_rate_radps,
-                    scale * uk(k)[1] / p.sigma_accel_mps2,
-                    scale * e_lat / p.sigma_path_m]
-        zN = xk(N)
-        e_lon = cr * (zN[NS.X] - xr) + sr * (zN[NS.Y] - yr)
-        e_lat = -sr * (zN[NS.X] - xr) + cr * (zN[NS.Y] - yr)
-        res += [e_lon / p.sigma_lon_m, e_lat / p.sigma_lat_m,
-                (zN[NS.YAW] - pr) / p.sigma_yaw_rad]
-        R = ca.vertcat(*res)
-        g = ca.vertcat(*defects)
-        J = ca.jacobian(R, V)
-        # Gauss–Newton Hessian, Levenberg–Marquardt regularised: the states between the
-        # nodes carry no cost of their own, and interior-point QP solvers need H > 0.
-        H = ca.mtimes(J.T, J) + p.regularization * ca.SX.eye(nv)
-        G = ca.jacobian(g, V)
-        lin = ca.Function("nmpc_lin", [V, P],
-                          [H, ca.densify(ca.mtimes(J.T, R)), G, ca.densify(g), ca.dot(R, R)])
-        self._lin = FastFunction(compile_cached(lin, key=self.vp.digest() + repr(p)))
-        self._h_sp, self._a_sp = H.sparsity(), G.sparsity()
-        opts: dict = {"error_on_fail": False}
-        if p.qp_solver == "hpipm":
-            opts.update(N=N, nx=[0] + [NX] * N, nu=[NU] * N + [0], ng=[0] * (N + 1),
-                        hpipm={"mode": "robust", "iter_max": 100})
-        elif p.qp_solver == "osqp":
-            opts.update(osqp={"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6})
-        else:
-            opts.update(print_iter=False, print_header=False, print_info=False)
-        self._qp = ca.conic("nmpc_qp", p.qp_solver, {"h": self._h_sp, "a": self._a_sp}, opts)
-        # simple bounds
-        lb = np.full(nv, -np.inf)
-        ub = np.full(nv, np.inf)
-        for k in range(N):
-            i = k * (NX + NU)  # u_k
-            lb[i], ub[i] = -p.steer_rate_max_radps, p.steer_rate_max_radps
-            lb[i + 1], ub[i + 1] = p.accel_min_mps2, p.accel_max_mps2
-            j = i + NU  # x_{k+1}
-            lb[j + NS.STEER], ub[j + NS.STEER] = -p.steer_max_rad, p.steer_max_rad
-        self._lb, self._ub = lb, ub
-        self._vx_rows = np.array([k * (NX + NU) + NU + NS.VX for k in range(N)])
-        self.nv = nv
+        nu, nc = NU * N, 2 * N
+        lin = compile_cached(condensed_linearisation(self.vp, p),
+                             key=self.vp.digest() + repr(replace(p, qp_solver="daqp")))
+        qp = ca.conic("nmpc_qp", p.qp_solver,
+                      {"h": ca.Sparsity.dense(nu, nu), "a": ca.Sparsity.dense(nc, nu)},
+                      dict(QP_OPTIONS[p.qp_solver], error_on_fail=False))
+        # one Function for linearisation + QP, called through its buffer: no DM conversions
+        U, P = ca.MX.sym("U", nu), ca.MX.sym("P", NX + 4)
+        lbu, ubu = ca.MX.sym("lbu", nu), ca.MX.sym("ubu", nu)
+        lbc, ubc = ca.MX.sym("lbc", nc), ca.MX.sym("ubc", nc)
+        H, g, C, c, cost, Z, S = lin(U, P)
+        sol = qp(h=H, g=g, a=C, lbx=lbu - U, ubx=ubu - U, lba=lbc - c, uba=ubc - c)
+        du = sol["x"]
+        Zp = Z + ca.horzcat(ca.MX(NX, 1), ca.reshape(ca.mtimes(S, du), NX, N))
+        rti = ca.Function("nmpc_rti", [U, P, lbu, ubu, lbc, ubc],
+                          [du, sol["lam_x"], sol["lam_a"], H, g, C, c, cost, Zp])
+        self._rti = FastFunction(rti)
+        self._lbu = np.tile([-p.steer_rate_max_radps, p.accel_min_mps2], N)
+        self._ubu = np.tile([p.steer_rate_max_radps, p.accel_max_mps2], N)
+        self._lbc = np.tile([-p.steer_max_rad, -np.inf], N)
+        self._ubc_steer = np.tile([p.steer_max_rad, 0.0], N)
+        self._vx_rows = np.arange(1, nc, 2)
 
     # -- helpers ---------------------------------------------------------------------------
-    def _pack(self, z: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """Decision vector from the state (NX, N+1) and input (NU, N) trajectories."""
-        blocks = np.vstack([w, z[:, 1:]])  # (NU + NX, N): u_k above x_{k+1}
-        return blocks.T.ravel()
-
-    def _unpack(self, v: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        blocks = v.reshape(self.N, NU + NX).T
-        z = np.empty((NX, self.N + 1))
-        z[:, 0] = x0
-        z[:, 1:] = blocks[NU:]
-        return z, blocks[:NU].copy()
-
-    def _initial_guess(self, x0: np.ndarray, v_ref: float) -> tuple[np.ndarray, np.ndarray]:
-        """Straight ahead at the current speed: a cold start."""
-        t = np.arange(self.N + 1) * self.p.dt_s
-        z = np.repeat(x0[:, None], self.N + 1, axis=1)
-        speed = max(x0[NS.VX], 0.0)
-        z[NS.X] = x0[NS.X] + speed * t * math.cos(x0[NS.YAW])
-        z[NS.Y] = x0[NS.Y] + speed * t * math.sin(x0[NS.YAW])
-        return z, np.zeros((NU, self.N))
-
     def shifted(self, state: NmpcState, dt_s: float) -> NmpcState:
         """The plan moved on by ``dt_s`` (linear interpolation, last values held)."""
-        if state.z is None:
+        if state.w is None:
             return state
-        grid = np.arange(self.N + 1) * self.p.dt_s
-        zs = np.array([np.interp(grid + dt_s, grid, row) for row in state.z])
-        ws = np.array([np.interp(grid[:-1] + dt_s, grid[:-1], row) for row in state.w])
-        return replace(state, z=zs, w=ws)
+        steps = max(dt_s, 0.0) / self.p.dt_s
+        return replace(state, z=_shift_columns(state.z, steps),
+                       w=_shift_columns(state.w, steps))
 
-    def _accept(self, step, a_nz, defect, lbx, ubx, tol: float = 1e-6) -> bool:
-        """QP status check. A reported success is taken; so is an interior-point
-        iteration limit (HPIPM status 1, usual on a cold start) whose step we verify
-        ourselves to be primal feasible — the dynamics and bounds hold to ``tol``."""
-        if not np.all(np.isfinite(step)):
+    def _accept(self, du, lam_x, lam_a, h, g, c_mat, lbx, ubx, lba, uba,
+                tol: float = 1e-6) -> bool:
+        """Status check of a QP solution, from its KKT conditions (the solver's own status
+        is not available through a buffer call): finite; primal feasible — the bounds and
+        the linearised state constraints hold to ``tol``; stationary — ‖H Δu + g + λ_x +
+        Cᵀλ_c‖∞ ≤ ``tol``·(1 + ‖g‖∞); and every multiplier's sign matches an active bound
+        (CasADi's convention: λ > 0 at an upper bound, λ < 0 at a lower one)."""
+        if not (np.all(np.isfinite(du)) and np.all(np.isfinite(lam_x))
+                and np.all(np.isfinite(lam_a))):
             return False
-        stats = self._qp.stats()
-        if stats.get("success", False):
-            return True
-        if self.p.qp_solver != "hpipm" or stats.get("return_status") != 1:
+        cdu = c_mat @ du
+        if np.any(du < lbx - tol) or np.any(du > ubx + tol):
             return False
-        eq = ca.DM(self._a_sp, a_nz) @ step
-        eq_ok = np.max(np.abs(np.asarray(eq).ravel() + defect)) < tol
-        bounds_ok = np.all(step >= lbx - tol) and np.all(step <= ubx + tol)
-        return bool(eq_ok and bounds_ok)
+        if np.any(cdu < lba - tol) or np.any(cdu > uba + tol):
+            return False
+        stat = h @ du + g + lam_x + c_mat.T @ lam_a
+        scale = 1.0 + float(np.max(np.abs(g)))
+        if float(np.max(np.abs(stat))) > tol * scale:
+            return False
+        gap = 1e3 * tol  # a multiplier this large must sit on its bound
+        dual_tol = tol * scale
+        for val, lam, lo, hi in ((du, lam_x, lbx, ubx), (cdu, lam_a, lba, uba)):
+            if np.any((lam > dual_tol) & (val < hi - gap)):
+                return False
+            if np.any((lam < -dual_tol) & (val > lo + gap)):
+                return False
+        return True
 
     # -- the call ----------------------------------------------------------------------------
     def solve(self, state: NmpcState, x0: np.ndarray, ref_xyyaw: tuple[float, float, float],
@@ -321,36 +357,39 @@ class Nmpc:
               ) -> tuple[NmpcState, NmpcResult]:
         """One real-time iteration towards ``ref_xyyaw`` from the measured state ``x0``."""
         t0 = time.perf_counter()
-        p = self.p
+        p, N = self.p, self.N
         x0 = np.asarray(x0, dtype=float)
         xr, yr, yaw_r = (float(v) for v in ref_xyyaw)
         yaw_r = x0[NS.YAW] + math.remainder(yaw_r - x0[NS.YAW], 2 * math.pi)  # nearest branch
         v_ref = max(float(v_ref_mps), 0.0)
         warm = self.shifted(state, dt_since_last_s)
-        cold = warm.z is None
-        z, w = (warm.z, warm.w) if not cold else self._initial_guess(x0, v_ref)
+        cold = warm.w is None
+        u = np.zeros(NU * N) if cold else warm.w.T.ravel()
         params = np.concatenate([x0, [xr, yr, yaw_r, v_ref]])
-        v = self._pack(z, w)
+        ubc = self._ubc_steer.copy()
+        # V_x ≤ V_ref, relaxed where braking at a_min cannot get there in one interval
+        ubc[self._vx_rows] = max(v_ref, float(x0[NS.VX]) + p.accel_min_mps2 * p.dt_s)
+        lbu, ubu, lbc = self._lbu, self._ubu, self._lbc
         ok = True
         cost = math.nan
         done = 0
+        z = None
         for _ in range(3 if cold else 1):  # a cold start gets a few more iterations
-            h, g, a, defect, c = self._lin(v, params)
-            cost = float(c[0])
-            lb, ub = self._lb, self._ub.copy()
-            ub[self._vx_rows] = max(v_ref, float(x0[NS.VX]) + p.accel_min_mps2 * p.dt_s)
-            sol = self._qp(h=ca.DM(self._h_sp, h), g=g, a=ca.DM(self._a_sp, a), lba=-defect,
-                           uba=-defect, lbx=lb - v, ubx=ub - v)
-            step = np.asarray(sol["x"]).ravel()
-            ok = self._accept(step, a, defect, lb - v, ub - v)
+            du, lam_x, lam_a, h, g, c_flat, c, cst, zp = self._rti(u, params, lbu, ubu, lbc,
+                                                                   ubc)
+            cost = float(cst[0])
+            c_mat = c_flat.reshape(NU * N, 2 * N).T
+            ok = self._accept(du, lam_x, lam_a, h.reshape(NU * N, NU * N), g, c_mat,
+                              lbu - u, ubu - u, lbc - c, ubc - c)
             if not ok:
                 ok = done > 0  # a later cold-start iteration failing keeps the earlier ones
                 break
-            v = v + step
+            u = u + du
+            z = zp.reshape(N + 1, NX).T.copy()
             done += 1
         elapsed = time.perf_counter() - t0
         if ok:
-            z, w = self._unpack(v, x0)
+            w = u.reshape(N, NU).T.copy()
             new = NmpcState(z=z, w=w, failures=0)
             return new, NmpcResult(float(w[0, 0]), float(w[1, 0]), "ok", elapsed, cost, z)
         # fallback: the previous plan, shifted; after repeated failures, ask for a stop
@@ -360,7 +399,7 @@ class Nmpc:
             steer_rate, accel = float(warm.w[0, 0]), float(warm.w[1, 0])
             pred = warm.z
         else:
-            steer_rate, accel, pred = 0.0, p.accel_min_mps2, np.repeat(x0[:, None], self.N + 1,
+            steer_rate, accel, pred = 0.0, p.accel_min_mps2, np.repeat(x0[:, None], N + 1,
                                                                         axis=1)
         return (replace(warm, failures=failures),
                 NmpcResult(steer_rate, accel, status, elapsed, cost, pred))
