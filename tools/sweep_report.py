@@ -132,16 +132,24 @@ def _value(row: dict, region: str, fig: str):
     return None if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
 
 
-MIN_SAMPLES = 50
-"""A region is plotted when some run has this many 100 Hz samples in it (0.5 s): a run that
-ends at a region's boundary leaves a few samples in the next one."""
-
-
 def regions_with_data(rows: list[dict]) -> list[str]:
+    """Regions some run has figures for, except those that begin where the runs end
+    (``vehicle.s_end_m``: a run that stops at a region's boundary projects a few samples
+    into the next one)."""
     names = sorted({c[:-len("_dy_max_m")] for c in rows[0] if c.endswith("_dy_max_m")
                     and not c.startswith("ekf_")})
-    return [n for n in names if any((r.get(f"{n}_samples") or 0) >= MIN_SAMPLES
-                                    and _value(r, n, "dy_max_m") is not None for r in rows)]
+    names = [n for n in names if any(_value(r, n, "dy_max_m") is not None for r in rows)]
+    ends = [r.get("vehicle.s_end_m") for r in rows]
+    if names and ends and all(isinstance(e, int | float) and e > 0 for e in ends):
+        from common.track import Track
+
+        tracks = {r.get("track") or "" for r in rows}
+        if len(tracks) == 1:
+            t = tracks.pop()
+            track = Track.from_file(t) if t else Track.default()
+            start = {g.name: g.s_start_m for g in track.regions}
+            names = [n for n in names if start.get(n, 0.0) < max(ends) - 1.0]
+    return names
 
 
 Curve = list[tuple[float, float, float, float, bool]]
@@ -263,7 +271,7 @@ def plot_param(rows: list[dict], keys: list[str], x: str, path: Path,
                frameon=False)
     fig.suptitle(f"ΔY against {x}: line = mean over seeds, band = min-max over seeds, "
                  f"x = run did not complete", y=0.005, va="bottom", fontsize=9)
-    fig.tight_layout(rect=(0, 0.03, 1, 0.93))
+    fig.tight_layout(rect=(0, 0.03, 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
