@@ -133,9 +133,16 @@ class _ScalarMap:
             raise DecodeError(f"{name}: more than {self.max_items} entries")
         out = {}
         for k, x in v.items():
-            key = _Str(64).check(f"{name} key", k)
-            out[key] = _Float(-1e12, 1e12).check(f"{name}[{key}]", x)
+            if type(k) is str and type(x) is float and len(k) <= 64 and -1e12 <= x <= 1e12:
+                out[k] = x  # the common case, checked inline (NaN fails the range test)
+                if k.isprintable():
+                    continue
+            key = _MAP_KEY.check(f"{name} key", k)
+            out[key] = _MAP_VALUE.check(f"{name}[{key}]", x)
         return out
+
+
+_MAP_KEY, _MAP_VALUE = _Str(64), _Float(-1e12, 1e12)
 
 
 def _f(spec, doc: str = ""):

@@ -437,6 +437,24 @@ def _truncated(cfg: DelayConfig) -> tuple[Any, float, float, float]:
     return dist, lo, hi, float(dist.cdf(hi) - dist.cdf(lo)) if hi > lo else 0.0
 
 
+class _GevPpf:
+    """The GEV inverse CDF in closed form, ``μ + σ((−ln q)^(−ξ) − 1)/ξ`` (``μ − σ ln(−ln q)``
+    at ξ = 0): scipy's ``genextreme.ppf`` to rounding (tests check 1e-12), without its
+    ~70 µs of argument handling per scalar call — one draw per message adds up. The
+    endpoints q ∈ {0, 1} go to scipy."""
+
+    def __init__(self, shape: float, loc_s: float, scale_s: float, fallback) -> None:
+        self.xi, self.loc, self.scale, self.fallback = shape, loc_s, scale_s, fallback
+
+    def __call__(self, q: float) -> float:
+        if not 0.0 < q < 1.0:
+            return self.fallback(q)
+        t = -math.log(q)
+        if self.xi == 0.0:
+            return self.loc - self.scale * math.log(t)
+        return self.loc + self.scale * math.expm1(-self.xi * math.log(t)) / self.xi
+
+
 class _Constant:
     def __init__(self, cfg: DelayConfig) -> None:
         self.min_s = self.value_s = cfg.value_s
@@ -451,10 +469,16 @@ class _Truncated:
     def __init__(self, cfg: DelayConfig) -> None:
         self.dist, self.min_s, self.max_s, self.window_prob = _truncated(cfg)
         self.redraws = 0
+        self.ppf = self._scipy_ppf
+        if cfg.model == "gev":
+            self.ppf = _GevPpf(cfg.shape, cfg.loc_s, cfg.scale_s, self._scipy_ppf)
+
+    def _scipy_ppf(self, q: float) -> float:
+        return float(self.dist.ppf(q))
 
     def sample(self, t_send_s: float, rng: np.random.Generator) -> float:
         for _ in range(MAX_DRAWS):
-            x = float(self.dist.ppf(rng.random()))
+            x = self.ppf(rng.random())
             if self.min_s <= x <= self.max_s:
                 return x
             self.redraws += 1

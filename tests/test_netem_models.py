@@ -21,6 +21,7 @@ from netem.models import (
     LossConfig,
     RateConfig,
     ReorderConfig,
+    _GevPpf,
 )
 from netem.presets import (
     PRESETS,
@@ -103,6 +104,15 @@ def test_constant_delay_is_exact():
 def test_draws_are_inverse_cdf_of_one_uniform_each():
     x, _ = delays(link(KS_CASES["gev"][0]), 20, seed=3)
     np.testing.assert_allclose(x, GEV.ppf(np.random.default_rng(3).random(20)), rtol=1e-14)
+
+
+@pytest.mark.parametrize("xi", [0.29, 0.0, -0.2, 0.5, 1e-12])
+def test_closed_form_gev_inverse_cdf_is_scipys(xi):
+    dist = stats.genextreme(c=-xi, loc=0.2, scale=0.009)
+    ppf = _GevPpf(xi, 0.2, 0.009, lambda q: float(dist.ppf(q)))
+    q = np.concatenate([np.random.default_rng(5).random(5000), [1e-300, 0.5, 1 - 1e-16]])
+    np.testing.assert_allclose([ppf(v) for v in q], dist.ppf(q), rtol=1e-12)
+    assert ppf(0.0) == dist.ppf(0.0) and ppf(1.0) == dist.ppf(1.0)  # scipy's endpoints
 
 
 def test_documented_draw_order_loss_delay_reorder_duplicate():

@@ -12,6 +12,7 @@ import json
 import math
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -20,7 +21,7 @@ from common.messages import ReferencePose, decode
 from common.runtime import read_log
 from common.track import Track
 from tools import runner
-from vehicle_side.nmpc import NMPC_RATE_HZ, Nmpc, NmpcParams, NmpcState
+from vehicle_side.nmpc import KKT_TOL, NMPC_RATE_HZ, Nmpc, NmpcParams, NmpcState, kkt_check
 from vehicle_side.node import TRAJ_COLUMNS
 from vehicle_side.plant import Plant, S, Y, initial_state, rate_input, uniform_env
 
@@ -349,6 +350,32 @@ def test_solve_falls_back_then_asks_to_stop(nmpc, monkeypatch):
     state, res = nmpc.solve(NmpcState(), x0, ref, V_REF, DT_NMPC)
     assert res.status == "fallback" and state.failures == 1
     assert (res.steer_rate_radps, res.accel_mps2) == (0.0, nmpc.p.accel_min_mps2)
+
+
+def test_kkt_check_accepts_the_optimum_and_rejects_wrong_answers():
+    """The solve status check: a QP with an active bound and an active constraint, solved by
+    the NMPC's QP solver, passes; a moved step, a flipped multiplier or a NaN fails."""
+    H = ca.DM([[2.0, 0.5], [0.5, 1.0]])
+    g = ca.DM([-4.0, 1.0])
+    C = ca.DM([[1.0, 1.0]])
+    lbx, ubx, lbc, ubc = ca.DM([-1.0, -0.5]), ca.DM([1.5, 2.0]), ca.DM([-ca.inf]), ca.DM([0.8])
+    qp = ca.conic("t", NmpcParams().qp_solver, {"h": H.sparsity(), "a": C.sparsity()})
+    sol = qp(h=H, g=g, a=C, lbx=lbx, ubx=ubx, lba=lbc, uba=ubc)
+    x, lx, lc = sol["x"], sol["lam_x"], sol["lam_a"]
+    assert float(lc[0]) > 0.1 and float(lx[1]) < -0.1  # C x at its upper, x₁ at its lower
+
+    def check(x=x, lx=lx, lc=lc):
+        return np.array(kkt_check(x, lx, lc, H, g, C, lbx, ubx, lbc, ubc)).ravel()
+
+    def accepted(k):
+        return np.isfinite(k[0]) and k[1] <= KKT_TOL and k[2] <= KKT_TOL and k[3] <= 0
+
+    assert accepted(check())
+    assert not accepted(check(x=x + ca.DM([1e-3, 0.0])))  # not stationary any more
+    assert not accepted(check(x=x + ca.DM([0.0, -1e-3])))  # below its lower bound
+    assert not accepted(check(lc=-lc))  # a multiplier of the wrong sign
+    assert not accepted(check(lx=lx + ca.DM([0.3, 0.0])))  # a multiplier on a free variable
+    assert not accepted(check(x=ca.DM([np.nan, float(x[1])])))
 
 
 @pytest.mark.slow

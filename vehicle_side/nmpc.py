@@ -248,6 +248,37 @@ def condensed_linearisation(vp: VehicleParams, p: NmpcParams) -> ca.Function:
                        ["U", "P"], ["H", "g", "C", "c", "cost", "Z", "S"])
 
 
+KKT_TOL = 1e-6
+"""Tolerance of the QP status check (:func:`kkt_check`)."""
+
+
+def kkt_check(du, lam_x, lam_c, H, g, C, lbx, ubx, lbc, ubc, tol: float = KKT_TOL):
+    """KKT residuals of a QP solution (CasADi expressions; MX inside the solver, DM in tests).
+
+    The QP: min ½ΔuᵀHΔu + gᵀΔu s.t. lbx ≤ Δu ≤ ubx, lbc ≤ CΔu ≤ ubc, with CasADi's sign
+    convention for the multipliers (λ > 0 at an upper bound, λ < 0 at a lower one). Returns
+    ``[probe, primal, stationarity, complementarity]``: ``probe`` is the sum of all entries
+    (not finite if any is not), ``primal`` the largest bound or constraint violation,
+    ``stationarity`` ‖HΔu + g + λ_x + Cᵀλ_c‖∞ / (1 + ‖g‖∞), and ``complementarity`` > 0 if a
+    multiplier larger than ``tol``·(1 + ‖g‖∞) sits more than 10³·``tol`` off its bound.
+    Accepted (:meth:`Nmpc._accept`): probe finite, primal and stationarity ≤ ``tol``,
+    complementarity ≤ 0.
+    """
+    cdu = ca.mtimes(C, du)
+    probe = ca.sum1(du) + ca.sum1(lam_x) + ca.sum1(lam_c)
+    primal = ca.fmax(ca.fmax(ca.mmax(lbx - du), ca.mmax(du - ubx)),
+                     ca.fmax(ca.mmax(lbc - cdu), ca.mmax(cdu - ubc)))
+    g_scale = 1.0 + ca.norm_inf(g)
+    stationarity = ca.norm_inf(ca.mtimes(H, du) + g + lam_x + ca.mtimes(C.T, lam_c)) / g_scale
+    d, gap = tol * g_scale, 1e3 * tol
+    comp = ca.fmax(
+        ca.fmax(ca.mmax(ca.fmin(lam_x - d, ubx - du - gap)),
+                ca.mmax(ca.fmin(-lam_x - d, du - lbx - gap))),
+        ca.fmax(ca.mmax(ca.fmin(lam_c - d, ubc - cdu - gap)),
+                ca.mmax(ca.fmin(-lam_c - d, cdu - lbc - gap))))
+    return ca.vertcat(probe, primal, stationarity, comp)
+
+
 def _shift_columns(m: np.ndarray, steps: float) -> np.ndarray:
     """Rows of ``m`` sampled on a uniform grid, read ``steps`` samples later (linear
     interpolation, the last column held)."""
@@ -302,11 +333,13 @@ class Nmpc:
         lbu, ubu = ca.MX.sym("lbu", nu), ca.MX.sym("ubu", nu)
         lbc, ubc = ca.MX.sym("lbc", nc), ca.MX.sym("ubc", nc)
         H, g, C, c, cost, Z, S = lin(U, P)
-        sol = qp(h=H, g=g, a=C, lbx=lbu - U, ubx=ubu - U, lba=lbc - c, uba=ubc - c)
+        bounds = (lbu - U, ubu - U, lbc - c, ubc - c)
+        sol = qp(h=H, g=g, a=C, lbx=bounds[0], ubx=bounds[1], lba=bounds[2], uba=bounds[3])
         du = sol["x"]
         Zp = Z + ca.horzcat(ca.MX(NX, 1), ca.reshape(ca.mtimes(S, du), NX, N))
-        rti = ca.Function("nmpc_rti", [U, P, lbu, ubu, lbc, ubc],
-                          [du, sol["lam_x"], sol["lam_a"], H, g, C, c, cost, Zp])
+        kkt = kkt_check(du, sol["lam_x"], sol["lam_a"], H, g, C, *bounds)
+        rti = ca.Function("nmpc_rti", [U, P, lbu, ubu, lbc, ubc], [du, kkt, cost, Zp],
+                          ["U", "P", "lbu", "ubu", "lbc", "ubc"], ["du", "kkt", "cost", "Z"])
         self._rti = FastFunction(rti)
         self._lbu = np.tile([-p.steer_rate_max_radps, p.accel_min_mps2], N)
         self._ubu = np.tile([p.steer_rate_max_radps, p.accel_max_mps2], N)
@@ -319,37 +352,16 @@ class Nmpc:
         """The plan moved on by ``dt_s`` (linear interpolation, last values held)."""
         if state.w is None:
             return state
-        steps = max(dt_s, 0.0) / self.p.dt_s
-        return replace(state, z=_shift_columns(state.z, steps),
-                       w=_shift_columns(state.w, steps))
+        both = np.vstack([state.z, np.hstack([state.w, state.w[:, -1:]])])
+        both = _shift_columns(both, max(dt_s, 0.0) / self.p.dt_s)
+        return replace(state, z=both[:NX], w=both[NX:, :-1])
 
-    def _accept(self, du, lam_x, lam_a, h, g, c_mat, lbx, ubx, lba, uba,
-                tol: float = 1e-6) -> bool:
-        """Status check of a QP solution, from its KKT conditions (the solver's own status
-        is not available through a buffer call): finite; primal feasible — the bounds and
-        the linearised state constraints hold to ``tol``; stationary — ‖H Δu + g + λ_x +
-        Cᵀλ_c‖∞ ≤ ``tol``·(1 + ‖g‖∞); and every multiplier's sign matches an active bound
-        (CasADi's convention: λ > 0 at an upper bound, λ < 0 at a lower one)."""
-        if not (np.all(np.isfinite(du)) and np.all(np.isfinite(lam_x))
-                and np.all(np.isfinite(lam_a))):
-            return False
-        cdu = c_mat @ du
-        if np.any(du < lbx - tol) or np.any(du > ubx + tol):
-            return False
-        if np.any(cdu < lba - tol) or np.any(cdu > uba + tol):
-            return False
-        stat = h @ du + g + lam_x + c_mat.T @ lam_a
-        scale = 1.0 + float(np.max(np.abs(g)))
-        if float(np.max(np.abs(stat))) > tol * scale:
-            return False
-        gap = 1e3 * tol  # a multiplier this large must sit on its bound
-        dual_tol = tol * scale
-        for val, lam, lo, hi in ((du, lam_x, lbx, ubx), (cdu, lam_a, lba, uba)):
-            if np.any((lam > dual_tol) & (val < hi - gap)):
-                return False
-            if np.any((lam < -dual_tol) & (val > lo + gap)):
-                return False
-        return True
+    def _accept(self, kkt: np.ndarray) -> bool:
+        """Status check of a QP solution from its KKT residuals (:func:`kkt_check`; the
+        solver's own status is not available through a buffer call)."""
+        probe, primal, stationarity, comp = (float(v) for v in kkt)
+        return (math.isfinite(probe) and primal <= KKT_TOL and stationarity <= KKT_TOL
+                and comp <= 0.0)
 
     # -- the call ----------------------------------------------------------------------------
     def solve(self, state: NmpcState, x0: np.ndarray, ref_xyyaw: tuple[float, float, float],
@@ -375,12 +387,9 @@ class Nmpc:
         done = 0
         z = None
         for _ in range(3 if cold else 1):  # a cold start gets a few more iterations
-            du, lam_x, lam_a, h, g, c_flat, c, cst, zp = self._rti(u, params, lbu, ubu, lbc,
-                                                                   ubc)
+            du, kkt, cst, zp = self._rti(u, params, lbu, ubu, lbc, ubc)
             cost = float(cst[0])
-            c_mat = c_flat.reshape(NU * N, 2 * N).T
-            ok = self._accept(du, lam_x, lam_a, h.reshape(NU * N, NU * N), g, c_mat,
-                              lbu - u, ubu - u, lbc - c, ubc - c)
+            ok = self._accept(kkt)
             if not ok:
                 ok = done > 0  # a later cold-start iteration failing keeps the earlier ones
                 break
