@@ -17,9 +17,12 @@ calling process, without Dask. Points run in-process on the virtual clock by def
 
 Each worker process keeps one plant and one NMPC (per QP solver) and hands them to every
 point it runs (:func:`_solvers`): the compiled CasADi code is cached on disk anyway
-(:mod:`common.casadi_cache`), and building the objects from the cache costs ~0.3 s per
-point here (the NMPC's QP set-up), 4-10 % of an SRPT point. They hold no state between
-runs (a test checks that a reused pair gives the same run).
+(:mod:`common.casadi_cache`), so no point compiles, but building the objects from that
+cache still costs time. Measured here (2 cores, noisy): 0.08 s per build with the condensed
+DAQP NMPC (0.27 s with the earlier HPIPM one); an SRPT point over 100 m took 0.69 s with the
+kept objects against 0.78 s building them afresh (median of 6, interleaved), ~2 % of a whole
+lap. Cheap to keep, and they hold no state between runs (a test checks that a reused pair
+gives the same run as a fresh one).
 
 Results and safety
 ------------------
