@@ -320,3 +320,17 @@ def test_threshold_and_selection_arithmetic():
     # 0.3 did not complete; 0.1: 0.2/0.1 + 0.6/0.6 = 3; 0.2: 0.1/0.1 + 1.05/0.6 = 2.75
     assert res["best"] == 0.2 and res["argmin"] == {"dy_rms_m": 0.2, "dy_max_m": 0.1}
     assert res["best_row"]["score"] == pytest.approx(2.75)
+
+
+@pytest.mark.slow
+def test_zenoh_transport_gives_the_inprocess_results(tmp_path):
+    """--transport zenoh: each point as three processes over loopback; same numbers."""
+    spec = parse_spec({"base": {"mode": "lad", "vehicle.s_end_m": 15.0},
+                       "grid": {"uplink.delay.value_s": [0.08]}})
+    a = sw.run_sweep(spec, tmp_path / "a", workers=0, progress=False)
+    b = sw.run_sweep(spec, tmp_path / "b", workers=0, transport="zenoh", progress=False)
+    assert b[0]["status"] == "ok", b[0]["error"]
+    assert b[0]["transport"] == "zenoh" and a[0]["transport"] == "inprocess"
+    assert (Path(b[0]["run_dir"]) / "netem.stderr").exists()  # the proxy ran as a process
+    same = {k: v for k, v in _comparable(a[0]).items() if k != "transport"}
+    assert same == {k: v for k, v in _comparable(b[0]).items() if k != "transport"}

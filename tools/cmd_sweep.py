@@ -81,9 +81,12 @@ def run_sweep_cmd(args: argparse.Namespace) -> int:
     if spec.select:
         res = select_best([r for r in rows if r["status"] == "ok"], spec.select.by,
                           spec.select.minimise)
-        print(f"best {spec.select.by} = {res['best']} (minimising "
-              f"{' + '.join(spec.select.minimise)}, each over its minimum; alone: "
-              + ", ".join(f"{f} -> {v}" for f, v in res["argmin"].items()) + ")")
+        if res["best"] is None:
+            print(f"no value of {spec.select.by} completed all its runs: nothing to select")
+        else:
+            print(f"best {spec.select.by} = {res['best']} (minimising "
+                  f"{' + '.join(spec.select.minimise)}, each over its minimum; alone: "
+                  + ", ".join(f"{f} -> {v}" for f, v in res["argmin"].items()) + ")")
     print(f"results: {Path(out) / 'results.parquet'} (and .csv); plots: srpt sweep-report "
           f"{out}")
     return 1 if failed else 0

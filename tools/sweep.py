@@ -160,7 +160,8 @@ def flatten_summary(summary: dict) -> dict[str, Any]:
     for k, v in (summary.get("nmpc") or {}).items():  # counts; solve times are wall
         if not isinstance(v, dict | list):
             row[f"nmpc_{k}"] = v
-    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in row.items()}
 
 
 def run_point(point: dict[str, Any]) -> dict[str, Any]:
@@ -239,6 +240,8 @@ class ResultStore:
         self._last_tables = 0.0
 
     def append(self, row: dict) -> None:
+        row = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+               for k, v in row.items()}  # strict JSON: no NaN or Infinity
         line = json.dumps(row, allow_nan=False, default=str) + "\n"
         fd = os.open(self.jsonl, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
