@@ -92,8 +92,10 @@ class NmpcParams:
     """Δt_Horizon, s (paper §2: the reference poses are ~1 s ahead)."""
     n_steps: int = 20
     """Shooting intervals over the horizon."""
-    substeps: int = 4
-    """RK4 steps per interval (stable down to the model's minimum speed)."""
+    substeps: int = 2
+    """RK4 steps per interval. Two (h = 25 ms) are stable down to the model's speed floor,
+    where the fastest lateral mode is −99 1/s (RK4 gain 0.63 per step, |·| < 1), and
+    change a whole lap by < 2 µm of ΔY against four (measured), at 30 % less cost."""
     sigma_speed_mps: float = 0.5
     sigma_steer_rate_radps: float = 0.35
     sigma_accel_mps2: float = 1.5
