@@ -208,3 +208,50 @@ def test_which_runs_go_on_which_figure():
     assert ekf_figure_runs([_fake("lad", "paper")]) == []
     only_ekf = [_fake("srpt-ekf", "none", 2), _fake("srpt-ekf", "none", 3)]
     assert fig11_runs(only_ekf) == [only_ekf[1]]  # the highest noise set
+
+
+def test_the_sweep_preset_runs_exactly_the_grid():
+    """``srpt experiment paper`` runs the sweep preset paper-grid: the same 14 cases."""
+    from tools.sweep import load_spec
+
+    got = set()
+    for p in load_spec("paper-grid").points():
+        cfg = load_config(None, [], **{k: v for k, v in p.settings.items()
+                                       if k in ("mode", "delay", "seed", "noise_set")})
+        got.add((cfg.mode, cfg.noise_set if cfg.mode == "srpt-ekf" else None, cfg.delay,
+                 cfg.seed))
+    assert got == {(c.mode, c.noise_set, c.delay, c.seed) for c in EXPERIMENT_GRID}
+    assert len(load_spec("paper-grid").points()) == 14
+
+
+def test_cli_experiment_paper_reports_what_the_sweep_ran(runs, tmp_path, monkeypatch, capsys):
+    """The glue: the sweep's ok rows become the report, a failed row is listed, the exit
+    status says a point failed, experiment.json records the wall time (the grid itself is
+    the sweep engine's, tested in test_sweep.py; here its result is stood in for)."""
+    import tools.sweep
+
+    calls = []
+
+    def fake_run_sweep(spec, out_dir, **kw):
+        calls.append((spec, Path(out_dir), kw))
+        rows = [{"point_id": f"p{i}", "status": "ok", "error": None, "run_dir": s["run_dir"],
+                 "mode": s["mode"], "delay": s["delay"]} for i, s in enumerate(runs)]
+        rows.append({"point_id": "p9", "status": "failed", "error": "RuntimeError: boom",
+                     "run_dir": str(tmp_path / "nowhere"), "mode": "srpt-ekf",
+                     "delay": "none", "noise_set": 4})
+        return rows
+
+    monkeypatch.setattr(tools.sweep, "run_sweep", fake_run_sweep)
+    out = tmp_path / "exp"
+    rc = cli.main(["experiment", "paper", "--out", str(out), "--workers", "2"])
+    assert rc == 1
+    assert calls == [("paper-grid", out / "sweep", {"workers": 2, "scheduler": None,
+                                                    "transport": "inprocess",
+                                                    "progress": True})]
+    text = capsys.readouterr().out
+    assert "3 runs ok, 1 failed" in text and "srpt-ekf n4, none (p9): RuntimeError: boom" in text
+    md = (out / "results.md").read_text()
+    assert "boom" in md and all(lab in md for lab in LABELS)
+    info = json.loads((out / "experiment.json").read_text())
+    assert (info["points"], info["ok"], info["failed"], info["workers"]) == (4, 3, 1, 2)
+    assert info["wall_time_s"] >= 0

@@ -32,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="teleoperation mode (default srpt-actual: it completes the lap "
                          "with the paper delay; the look-ahead driver leaves the road)")
     br.add_argument("--delay", default="paper", help="link preset or file (default paper)")
+    br.add_argument("--noise-set", type=int, default=None, choices=range(1, 6), metavar="1..5",
+                    help="srpt-ekf: measurement-noise set (default 1)")
     br.add_argument("--seed", type=int, default=1)
     br.add_argument("--transports", default="inprocess,zenoh",
                     help="comma-separated transports to measure (default inprocess,zenoh)")
@@ -120,14 +122,16 @@ def bench_run(args: argparse.Namespace) -> int:
         if t not in ("inprocess", "zenoh"):
             raise ValueError(f"unknown transport {t!r}")
     out = args.out_dir or tempfile.mkdtemp(prefix="srpt-bench-")
-    result: dict = {"mode": args.mode, "delay": args.delay, "seed": args.seed, "runs": {}}
+    result: dict = {"mode": args.mode, "delay": args.delay, "seed": args.seed,
+                    "noise_set": args.noise_set, "runs": {}}
     try:
         for t in transports:
             s = runner.run(load_config(None, [], mode=args.mode, delay=args.delay,
-                                       seed=args.seed, transport=t, out_dir=out))
+                                       seed=args.seed, noise_set=args.noise_set, transport=t,
+                                       out_dir=out))
             result["runs"][t] = {k: s[k] for k in ("completed", "sim_time_s", "wall_time_s",
                                                     "realtime_factor", "loop_wall_time_s",
-                                                    "loop_realtime_factor", "dy_max_m")}
+                                                    "loop_realtime_factor", "dy_max_m", "nmpc")}
     finally:
         if args.out_dir is None:
             shutil.rmtree(out, ignore_errors=True)
@@ -146,6 +150,11 @@ def bench_run(args: argparse.Namespace) -> int:
             print(f"{t:>9}: {r['sim_time_s']:.1f} s simulated, {r['realtime_factor']:.1f}x real "
                   f"time overall, {r['loop_realtime_factor']:.1f}x in the tick loop"
                   + ("" if r["completed"] else " (lap not completed)"))
+            nm = r["nmpc"]
+            if nm.get("solves"):
+                print(f"{'':>9}  NMPC: {nm['solves']} solves, {nm['solve_ms_p50']:.3f} ms "
+                      f"median, {nm['solve_ms_p99']:.3f} ms p99, {nm['solve_ms_max']:.3f} ms "
+                      f"max, {nm['failures']} failures")
         if "zenoh_vs_inprocess" in result:
             print(f"zenoh / inprocess: {result['zenoh_vs_inprocess']:.2f} overall, "
                   f"{result['zenoh_vs_inprocess_loop']:.2f} in the loop")
