@@ -374,7 +374,27 @@ def make_local_cluster(workers: int | None = None):
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,
                           "distributed.scheduler.worker-saturation": 1.0}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                            dashboard_address=None, silence_logs=logging.ERROR)
+                            dashboard_address=":0",  # any free port: no clash with another sweep
+                            silence_logs=logging.ERROR)
+
+
+def _ignore_sigint_plugin():
+    """A worker plugin: a local worker ignores SIGINT, so that Ctrl-C (sent to the whole
+    process group) reaches only the client, which cancels the points and closes the
+    cluster in order (instead of every worker printing a KeyboardInterrupt traceback)."""
+    from distributed import WorkerPlugin
+
+    class IgnoreSigint(WorkerPlugin):
+        name = "srpt-ignore-sigint"
+
+        def setup(self, worker) -> None:
+            import signal
+            import threading
+
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    return IgnoreSigint()
 
 
 def _killed_row(point: dict, exc: BaseException) -> dict:
@@ -395,6 +415,7 @@ def _run_dask(todo: list[dict], on_row, workers, scheduler) -> None:
     else:
         cluster = make_local_cluster(workers)
         client = Client(cluster)
+        client.register_plugin(_ignore_sigint_plugin())
     futures = {}
     try:
         for p in todo:
