@@ -80,6 +80,8 @@ WALL_COLUMNS = ("wall_time_s", "realtime_factor", "loop_wall_time_s", "loop_real
                 "worker", "finished_unix_s", "attempt")
 """Row columns that depend on the machine and the moment, not on the point's settings."""
 TABLE_EVERY_S = 2.0
+WORKER_ENVIRON = {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
+"""Environment of local worker processes (see :func:`make_local_cluster`)."""
 _FIRST_COLUMNS = ("point_id", "status", "error", "run_dir")
 
 
@@ -360,6 +362,9 @@ class Progress:
 def make_local_cluster(workers: int | None = None):
     """A LocalCluster of ``workers`` (default: cores) single-threaded worker processes.
 
+    The workers get Dask's usual one-thread BLAS settings but not its
+    ``MALLOC_TRIM_THRESHOLD_=65536``: with it a lap ran ~20 % slower here (3.5 s against
+    2.9 s, the many small numpy allocations of a run being trimmed back to the OS).
     Its scheduler has ``allowed-failures = 0``: a worker death fails the task at once and
     :func:`run_sweep` retries it once itself; and ``worker-saturation = 1``: a worker holds
     only the point it runs (a death then fails that point alone, not one queued behind it;
@@ -372,7 +377,8 @@ def make_local_cluster(workers: int | None = None):
 
     n = workers or os.cpu_count() or 1
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,
-                          "distributed.scheduler.worker-saturation": 1.0}):
+                          "distributed.scheduler.worker-saturation": 1.0,
+                          "distributed.nanny.pre-spawn-environ": WORKER_ENVIRON}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                             dashboard_address=":0",  # any free port: no clash with another sweep
                             silence_logs=logging.ERROR)
