@@ -277,6 +277,27 @@ def plot_param(rows: list[dict], keys: list[str], x: str, path: Path,
     return path
 
 
+MAX_TABLE_ROWS = 200
+"""report.md lists every point up to this many (a bigger sweep: see results.csv)."""
+
+
+def point_table(rows: list[dict], keys: list[str]) -> list[str]:
+    """Markdown lines: one row per point, max |ΔY| / RMS ΔY per region and for the run."""
+    regions = regions_with_data(rows)
+    shown = [k for k in keys if k not in ("noise_set",)]
+    head = ["mode" if k == "mode" else k for k in shown] + ["completed", "run"] + regions
+    md = ["## Points (max |ΔY| / RMS ΔY, m)", "", "| " + " | ".join(head) + " |",
+          "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [line_label(r, [], "") if k == "mode" else _fmt(r.get(k)) for k in shown]
+        cells.append("yes" if r.get("completed") else "no")
+        for region in [LAP] + regions:
+            mx, rms = _value(r, region, "dy_max_m"), _value(r, region, "dy_rms_m")
+            cells.append("–" if mx is None else f"{mx:.3f} / {rms:.3f}")
+        md.append("| " + " | ".join(cells) + " |")
+    return md + [""]
+
+
 def _fmt(v) -> str:
     if v is None:
         return "–"
@@ -318,6 +339,8 @@ def write_sweep_report(results: str | Path, out: str | Path | None = None,
             md.append(f"| {label} | {_fmt(t['first_exceeding'])} | {_fmt(t['last_below'])} "
                       f"| {t['values']} |")
         md.append("")
+    if ok and len(ok) <= MAX_TABLE_ROWS:
+        md += point_table(ok, keys)
     sel = manifest.get("select")
     if sel and ok:
         res = select_best(ok, sel["by"], sel["minimise"])
