@@ -27,7 +27,7 @@ SMALL = {
 
 
 def _comparable(row: dict) -> dict:
-    return {k: v for k, v in row.items() if k not in sw.WALL_COLUMNS and k != "run_dir"}
+    return {k: v for k, v in row.items() if not sw.is_wall_column(k) and k != "run_dir"}
 
 
 @pytest.fixture(scope="module")
@@ -292,8 +292,8 @@ def test_reused_solvers_give_the_fresh_run(tmp_path):
                           out_dir=str(tmp_path / "fresh"),
                           delay=str(tmp_path / "sweep" / "links" / f"{rows[1]['point_id']}.toml"))
     fresh = sw.flatten_summary(runner.run(cfg))
-    assert {k: v for k, v in fresh.items() if k not in sw.WALL_COLUMNS} == {
-        k: rows[1][k] for k in fresh if k not in sw.WALL_COLUMNS}
+    assert {k: v for k, v in fresh.items() if not sw.is_wall_column(k)} == {
+        k: rows[1][k] for k in fresh if not sw.is_wall_column(k)}
 
 
 # --- reports -----------------------------------------------------------------------------

@@ -45,8 +45,8 @@ Rows
 ``point_id``, ``status`` ("ok" or "failed"), ``error``, ``run_dir``, every setting of the
 point (dotted keys: ``mode``, ``seed``, ``operator.k1_radpm``, ``downlink.delay.loc_s``, ...),
 then the summary flattened: ``completed``, ``dy_max_m``, ``dy_rms_m``, per region
-``A_dy_max_m``, ``A_dy_rms_m``, ``A_v_mean_mps``, ``A_samples``, ..., ``msg_*``, ``ekf_*``
-(EKF runs; None otherwise), and the machine-dependent :data:`WALL_COLUMNS`.
+``A_dy_max_m``, ``A_dy_rms_m``, ``A_v_mean_mps``, ..., ``msg_*``, ``nmpc_*`` counts, ``ekf_*``
+(EKF runs; None otherwise), and the machine-dependent columns (:func:`is_wall_column`).
 """
 
 from __future__ import annotations
@@ -72,13 +72,18 @@ from tools.sweep_spec import (
 )
 
 __all__ = ["SweepSpec", "load_spec", "preset_names", "run_sweep", "run_point", "WALL_COLUMNS",
-           "read_rows", "make_local_cluster"]
+           "is_wall_column", "read_rows", "make_local_cluster"]
 
 WALL_COLUMNS = ("wall_time_s", "realtime_factor", "loop_wall_time_s", "loop_realtime_factor",
                 "nmpc_solve_ms_p50", "nmpc_solve_ms_p99", "nmpc_solve_ms_max",
                 "nmpc_deadline_misses", "point_wall_s",
                 "worker", "finished_unix_s", "attempt")
 """Row columns that depend on the machine and the moment, not on the point's settings."""
+
+
+def is_wall_column(name: str) -> bool:
+    """True for a column that depends on the machine (any NMPC solve-time figure too)."""
+    return name in WALL_COLUMNS or name.startswith("nmpc_solve_ms")
 TABLE_EVERY_S = 2.0
 WORKER_ENVIRON = {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
 """Environment of local worker processes (see :func:`make_local_cluster`)."""
@@ -141,7 +146,7 @@ def flatten_summary(summary: dict) -> dict[str, Any]:
               "safe_stops", "transport", "clock"):
         row[k] = summary.get(k)
     for name, reg in (summary.get("regions") or {}).items():
-        for f in ("dy_max_m", "dy_rms_m", "v_mean_mps", "samples"):
+        for f in ("dy_max_m", "dy_rms_m", "v_mean_mps"):
             row[f"{name}_{f}"] = reg.get(f)
     for k, v in (summary.get("messages") or {}).items():
         row[f"msg_{k}"] = v
@@ -258,7 +263,7 @@ class ResultStore:
         for r in rows:
             for k in r:
                 if k not in cols and k not in tail:
-                    (tail if k in WALL_COLUMNS else cols).append(k)
+                    (tail if is_wall_column(k) else cols).append(k)
         return cols + tail
 
     def write_tables(self, rows: list[dict], force: bool = True) -> None:
