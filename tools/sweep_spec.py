@@ -56,6 +56,7 @@ same id in any spec, which is what lets a rerun skip finished points.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -160,6 +161,10 @@ class SweepSpec:
 
     def points(self) -> list[Point]:
         """All points, validated, in expansion order; ValueError naming point and key."""
+        return list(self._points)
+
+    @functools.cached_property
+    def _points(self) -> tuple[Point, ...]:  # ~1 ms a point (link validation): once
         axes: list[list[dict[str, Any]]] = []
         if self.cases:
             axes.append(list(self.cases))
@@ -179,7 +184,7 @@ class SweepSpec:
                 continue
             seen.add(pid)
             out.append(Point(pid, settings))
-        return out
+        return tuple(out)
 
 
 # --- loading -----------------------------------------------------------------------------
