@@ -306,6 +306,9 @@ def test_sweep_report_plots_and_tables(serial, tmp_path):
     assert img.shape[0] > 400 and img.shape[1] > 400  # one column: the whole run
     md = paths["report.md"].read_text()
     assert "| lad |" in md and "first exceeding" in md
+    # the same from the CSV table alone (types parsed back, swept keys found from the rows)
+    csv_md = write_sweep_report(out / "results.csv", tmp_path / "csv")["report.md"].read_text()
+    assert csv_md.split("## Against")[1] == md.split("## Against")[1]
 
 
 def test_threshold_and_selection_arithmetic():
