@@ -322,7 +322,7 @@ def test_threshold_and_selection_arithmetic():
     res = select_best(rows, "x", ["dy_rms_m", "dy_max_m"])
     # 0.3 did not complete; 0.1: 0.2/0.1 + 0.6/0.6 = 3; 0.2: 0.1/0.1 + 1.05/0.6 = 2.75
     assert res["best"] == 0.2 and res["argmin"] == {"dy_rms_m": 0.2, "dy_max_m": 0.1}
-    assert res["best_row"]["score"] == pytest.approx(2.75)
+    assert res["best_row"]["score"] == pytest.approx(2.75) and not res["at_edge"]
 
 
 @pytest.mark.slow

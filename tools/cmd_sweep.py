@@ -86,7 +86,8 @@ def run_sweep_cmd(args: argparse.Namespace) -> int:
         else:
             print(f"best {spec.select.by} = {res['best']} (minimising "
                   f"{' + '.join(spec.select.minimise)}, each over its minimum; alone: "
-                  + ", ".join(f"{f} -> {v}" for f, v in res["argmin"].items()) + ")")
+                  + ", ".join(f"{f} -> {v}" for f, v in res["argmin"].items()) + ")"
+                  + ("; at the edge of the swept range" if res["at_edge"] else ""))
     print(f"results: {Path(out) / 'results.parquet'} (and .csv); plots: srpt sweep-report "
           f"{out}")
     return 1 if failed else 0

@@ -226,8 +226,10 @@ def select_best(rows: list[dict], by: str, minimise: list[str] | tuple[str, ...]
                       all(mins[f] > 0 for f in minimise) else None)
     best = min((t for t in comp if t["score"] is not None), key=lambda t: t["score"])
     argmin = {f: min(comp, key=lambda t, f=f: t[f])["value"] for f in minimise}
+    values = [t["value"] for t in table]
     return {"by": by, "minimise": list(minimise), "best": best["value"], "best_row": best,
-            "argmin": argmin, "table": table}
+            "argmin": argmin, "at_edge": best["value"] in (values[0], values[-1]),
+            "table": table}
 
 
 def plot_param(rows: list[dict], keys: list[str], x: str, path: Path,
@@ -350,7 +352,9 @@ def write_sweep_report(results: str | Path, out: str | Path | None = None,
                f"Minimising {' and '.join(sel['minimise'])} (each divided by its smallest "
                f"value over the completed runs, summed): **{sel['by']} = "
                f"{_fmt(res['best'])}**; minimisers of each alone: "
-               + ", ".join(f"{f}: {_fmt(v)}" for f, v in res["argmin"].items()) + ".", ""]
+               + ", ".join(f"{f}: {_fmt(v)}" for f, v in res["argmin"].items()) + "."
+               + (" The best value is at the edge of the swept range: the minimum may lie "
+                  "outside it." if res["at_edge"] else ""), ""]
     if failed:
         md += ["## Failed points", "", "| point | error |", "|---|---|"]
         md += [f"| {r['point_id']} | {str(r.get('error'))[:200]} |" for r in failed]
