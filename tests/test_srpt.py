@@ -352,6 +352,22 @@ def test_solve_falls_back_then_asks_to_stop(nmpc, monkeypatch):
     assert (res.steer_rate_radps, res.accel_mps2) == (0.0, nmpc.p.accel_min_mps2)
 
 
+def test_nmpc_from_above_the_speed_cap_brakes_without_failing(nmpc):
+    """An estimate 5 % above V_Ref with a small side slip, as the EKF gives at the start
+    with noise sets 2-5 (wheel speed read 5 % high): the speed bound follows a braking
+    envelope, so every solve succeeds and the car slows down. With a bound of
+    v̂_x - 3 m/s² × 50 ms at every node, the model could not meet it at the first node
+    (v_y r adds to v̇_x) and all these solves failed."""
+    # [x, y, ψ, v_x, v_y, r, δ]: the estimate at t = 20 ms of an srpt-ekf noise-set-5 lap
+    x0 = np.array([0.1284, 0.0027, -1e-4, 1.05 * V_REF, 0.1337, -0.0082, 0.0104])
+    state = NmpcState()
+    for k in range(10):
+        state, res = nmpc.solve(state, x0, (6.24, 0.002, 0.0), V_REF, DT_NMPC)
+        assert res.status == "ok", k
+        assert res.accel_mps2 < -0.5  # measured -3.0 (a_min) on every call
+        assert np.all(state.z[3, 1:] <= 1.05 * V_REF + 1e-6)
+
+
 def test_kkt_check_accepts_the_optimum_and_rejects_wrong_answers():
     """The solve status check: a QP with an active bound and an active constraint, solved by
     the NMPC's QP solver, passes; a moved step, a flipped multiplier or a NaN fails."""

@@ -13,9 +13,13 @@ Optimal control problem, horizon ``horizon_s`` = 1 s in ``n_steps`` = 20 interva
     min  Σ_k (v_k − V_ref)²/σ_v² + δ̇_k²/σ_δ̇² + a_k²/σ_a² + e_lat,k²/σ_path²   (each / N)
          + e_lon,N²/σ_lon² + e_lat,N²/σ_lat² + e_ψ,N²/σ_ψ²
     s.t. x_{k+1} = F(x_k, u_k),  x_0 = x̂,  |δ̇| ≤ 20 °/s,  −3 ≤ a ≤ 1 m/s²,
-         v_k ≤ V_ref,  |δ_k| ≤ δ_max
+         v_k ≤ max(V_ref, v̂_x + a_min t_k / 2),  |δ_k| ≤ δ_max
 
-where (e_lon, e_lat, e_ψ) is the predicted pose expressed in the reference pose's frame.
+where (e_lon, e_lat, e_ψ) is the predicted pose expressed in the reference pose's frame and
+the speed bound is relaxed along a braking envelope when the car starts above V_ref (an
+EKF estimate a few % high, a lowered cap): a bound the model cannot reach in the first
+interval makes the QP infeasible (measured: five failed solves at the start of every
+srpt-ekf lap with noise sets 2–5, whose wheel speed reads 5 % high).
 The terminal terms put the car at the reference pose at the end of the horizon; e_lon is
 weighted loosely, so the car may arrive a little late rather than miss laterally. The stage
 term on e_lat, the distance from the reference pose's heading line, is what makes the
@@ -348,6 +352,7 @@ class Nmpc:
         self._lbc = np.tile([-p.steer_max_rad, -np.inf], N)
         self._ubc_steer = np.tile([p.steer_max_rad, 0.0], N)
         self._vx_rows = np.arange(1, nc, 2)
+        self._t_nodes = p.dt_s * np.arange(1, N + 1)  # time of x_1 … x_N
 
     # -- helpers ---------------------------------------------------------------------------
     def shifted(self, state: NmpcState, dt_s: float) -> NmpcState:
@@ -381,8 +386,10 @@ class Nmpc:
         u = np.zeros(NU * N) if cold else warm.w.T.ravel()
         params = np.concatenate([x0, [xr, yr, yaw_r, v_ref]])
         ubc = self._ubc_steer.copy()
-        # V_x ≤ V_ref, relaxed where braking at a_min cannot get there in one interval
-        ubc[self._vx_rows] = max(v_ref, float(x0[NS.VX]) + p.accel_min_mps2 * p.dt_s)
+        # V_x ≤ V_ref; from above V_ref (an estimate a few % high, a lowered cap) relaxed to
+        # a braking envelope at half of a_min, which the QP can always meet
+        ubc[self._vx_rows] = np.maximum(
+            v_ref, float(x0[NS.VX]) + 0.5 * p.accel_min_mps2 * self._t_nodes)
         lbu, ubu, lbc = self._lbu, self._ubu, self._lbc
         ok = True
         cost = math.nan
