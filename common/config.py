@@ -107,7 +107,7 @@ class ZenohSettings:
     gossip_scouting: bool = False
     startup_timeout_s: float = 60.0
     """How long a node waits for its peers before giving up, s (a first start on a fresh
-    machine compiles the plant and the NMPC, ~35 s; ``srpt run`` compiles before it
+    machine compiles the plant and the NMPC, ~7 s; ``srpt run`` compiles before it
     starts the nodes)."""
 
     def __post_init__(self):
