@@ -131,7 +131,11 @@ def bench_run(args: argparse.Namespace) -> int:
                                        out_dir=out))
             result["runs"][t] = {k: s[k] for k in ("completed", "sim_time_s", "wall_time_s",
                                                     "realtime_factor", "loop_wall_time_s",
-                                                    "loop_realtime_factor", "dy_max_m", "nmpc")}
+                                                    "loop_realtime_factor", "dy_max_m", "nmpc",
+                                                    "compute_s")}
+            core = sum(s["compute_s"].values())
+            result["runs"][t]["core_realtime_factor"] = s["sim_time_s"] / core
+            result["runs"][t]["core_share_of_loop"] = core / s["loop_wall_time_s"]
     finally:
         if args.out_dir is None:
             shutil.rmtree(out, ignore_errors=True)
@@ -155,6 +159,12 @@ def bench_run(args: argparse.Namespace) -> int:
                 print(f"{'':>9}  NMPC: {nm['solves']} solves, {nm['solve_ms_p50']:.3f} ms "
                       f"median, {nm['solve_ms_p99']:.3f} ms p99, {nm['solve_ms_max']:.3f} ms "
                       f"max, {nm['failures']} failures")
+            cs = r["compute_s"]
+            print(f"{'':>9}  numerical cores "
+                  + ", ".join(f"{k} {v:.2f} s" for k, v in cs.items() if v > 0)
+                  + f": {100 * r['core_share_of_loop']:.0f} % of the loop, alone "
+                    f"{r['core_realtime_factor']:.0f}x real time; the rest is the runtime "
+                    f"(messages, proxy, operator, logs)")
         if "zenoh_vs_inprocess" in result:
             print(f"zenoh / inprocess: {result['zenoh_vs_inprocess']:.2f} overall, "
                   f"{result['zenoh_vs_inprocess_loop']:.2f} in the loop")

@@ -31,8 +31,10 @@ from common.track import Track
 WALL_START_S = 3.0
 """Wall clock: seconds from launch to the run's t = 0 (Zenoh sessions open in ~1.5 s)."""
 WALL_FIELDS = ("wall_time_s", "realtime_factor", "loop_wall_time_s", "loop_realtime_factor",
-               "nmpc")
-"""Summary fields that depend on the machine, not on the run (``nmpc`` holds solve times)."""
+               "nmpc", "compute_s")
+"""Summary fields that depend on the machine, not on the run (``nmpc`` holds solve times,
+``compute_s`` the wall seconds the vehicle spent in its numerical cores: plant, track
+lookups, EKF (sensors included), NMPC)."""
 
 
 def load_track(cfg: RunConfig) -> Track:
@@ -240,6 +242,7 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float) -> dict:
         },
         "safe_stops": veh["safe_stops"],
         "nmpc": veh["nmpc"],
+        "compute_s": veh["compute_s"],
         "ekf": veh["ekf"],
         "noise_set": cfg.noise_set if cfg.mode == "srpt-ekf" else None,
         "run_id": cfg.run_id,

@@ -26,6 +26,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import time
 from collections import deque
 from pathlib import Path
 
@@ -113,6 +114,8 @@ class VehicleNode(Node):
         self._nmpc_stop = False
         self._last_solve_us: int | None = None
         self.nmpc_times: list[float] = []
+        self.compute_s = {"plant": 0.0, "track": 0.0, "ekf": 0.0}
+        """Wall time spent in the numerical cores during the run, s (NMPC: ``nmpc_times``)."""
         self.nmpc_fallbacks = 0
         self.nmpc_stops = 0
         self.bad_refs = 0
@@ -177,7 +180,9 @@ class VehicleNode(Node):
     def tick(self, t_us: int, delivered: dict[str, list[Delivered]]) -> None:
         self._take_uplink(t_us, delivered.get(keys.UP, []))
         self._watchdog(t_us)
+        t0 = time.perf_counter()
         env, proj = self.env_of(self.x, self._hint)
+        t1 = time.perf_counter()
         self._hint = proj.index
         est = self._estimate()  # the state at t_us as the vehicle believes it, once per tick
         if t_us >= self._next_pub_us():
@@ -188,12 +193,18 @@ class VehicleNode(Node):
             self._run_nmpc(t_us, est)
         steer_cmd, accel, u = self._control()
         x_prev, y_prev = self.x, self._y_last
+        t2 = time.perf_counter()
         self.x, y = self.plant.step(x_prev, u, env)
+        t3 = time.perf_counter()
         self._y_last = y
         if not np.all(np.isfinite(self.x)):
             raise FloatingPointError(f"vehicle: plant state not finite at t = {t_us} µs")
+        cost = self.compute_s
+        cost["track"] += t1 - t0
+        cost["plant"] += t3 - t2
         if self.use_ekf:
             self._sense_and_estimate(t_us, y, accel)
+            cost["ekf"] += time.perf_counter() - t3
         beta = math.atan2(x_prev[S.V], max(abs(x_prev[S.U]), 0.01))
         row = (t_us / 1e6, x_prev[S.X], x_prev[S.Y], x_prev[S.YAW], x_prev[S.U], x_prev[S.V],
                x_prev[S.R], x_prev[S.STEER], y[Y.STEER_RATE], y[Y.AY], accel, steer_cmd,
@@ -377,7 +388,8 @@ class VehicleNode(Node):
         return {name: arr[:, i] for i, name in enumerate(TRAJ_COLUMNS)}
 
     def result(self) -> dict:
-        """The vehicle's part of the run summary (deterministic fields only)."""
+        """The vehicle's part of the run summary (the machine-dependent fields are those in
+        ``tools.runner.WALL_FIELDS``: loop time, NMPC solve times, ``compute_s``)."""
         tr = self.trajectory()
         n = len(tr["t_s"])
         dy = tr["dy_m"]
@@ -402,6 +414,7 @@ class VehicleNode(Node):
             "loop_wall_time_s": self.loop_wall_time_s,
             "nmpc": self._nmpc_summary(),
             "ekf": self._ekf_summary(tr),
+            "compute_s": dict(self.compute_s, nmpc=float(np.sum(self.nmpc_times))),
         }
 
     def _ekf_summary(self, tr: dict[str, np.ndarray]) -> dict | None:
