@@ -33,13 +33,14 @@ solution shifted by the call period (warm start). The QP is condensed onto the 2
 stage by stage) and solved by a dense active-set solver, DAQP [2] by default (qpOASES
 selectable), through CasADi's ``conic``; linearisation and QP form one CasADi Function
 called through ``Function.buffer()`` (no DM conversions), the linearisation compiled to
-C and cached (:mod:`common.casadi_cache`). Measured on this machine: 0.26 ms median per
-solve against 1.0 ms for the multiple-shooting formulation with HPIPM, whose PyPI build
-runs BLASFEO's generic target (~50 µs per interior-point iteration). Every solve is
-checked by its KKT conditions (the solver's status is not available through a buffer
-call, :meth:`Nmpc._accept`): on a failure (or a non-finite result) the controller
-returns the previous plan, shifted — the fallback — and after ``max_failures``
-consecutive failures it reports ``"stop"`` so the vehicle stops safely.
+C and cached (:mod:`common.casadi_cache`). Measured on this machine: 0.24 ms median per
+solve (0.37 ms p99 over a lap) against 1.0 ms for the multiple-shooting formulation with
+HPIPM that came before, whose PyPI build runs BLASFEO's generic target (~50 µs per
+interior-point iteration). Every solve is checked by its KKT conditions (the solver's
+status is not available through a buffer call, :meth:`Nmpc._accept`): on a failure (or a
+non-finite result) the controller returns the previous plan, shifted — the fallback — and
+after ``max_failures`` consecutive failures it reports ``"stop"`` so the vehicle stops
+safely.
 
 References
 ----------
@@ -199,8 +200,9 @@ def condensed_linearisation(vp: VehicleParams, p: NmpcParams) -> ca.Function:
     The states are simulated from x̂ (single shooting); their sensitivities S_k = ∂x_k/∂U
     are propagated stage by stage, S_{k+1} = A_k S_k + B_k E_k with the interval's Jacobians
     A_k, B_k, so that the QP in ΔU alone is formed without expanding the whole horizon
-    symbolically (that would be 40 forward sweeps through 80 RK4 steps). Outputs: the dense
-    Hessian ``H`` = JᵀJ + λI and gradient ``g`` = JᵀR of the least-squares cost, the state
+    symbolically (that would be 40 forward sweeps through 40 RK4 steps). Outputs: the dense
+    Gauss–Newton Hessian ``H`` = JᵀJ + diag(w_u²) + λI and gradient ``g`` = JᵀR + w_u²⊙U of
+    the least-squares cost (the input-effort residuals w_u⊙U are linear), the state
     constraint rows ``C`` = ∂c/∂U and values ``c`` = [δ_1, v_x,1, …, δ_N, v_x,N], the cost
     RᵀR, the simulated states ``Z`` (NX × N+1, x̂ first) and ``S`` (NX·N × NU·N: S_1 … S_N
     stacked) for the linear prediction of the plan after the step.
