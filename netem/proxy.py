@@ -212,7 +212,8 @@ class ProxyNode:
             out[d.name] = s
         if self.lateness_us:
             late = np.array(self.lateness_us) / 1e3
-            out["scheduler_lateness_ms"] = {"p50": float(np.percentile(late, 50)),
+            out["scheduler_lateness_ms"] = {"n": int(late.size), "min": float(late.min()),
+                                            "p50": float(np.percentile(late, 50)),
                                             "p99": float(np.percentile(late, 99)),
                                             "max": float(late.max())}
         return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from pathlib import Path
 
@@ -166,9 +167,15 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
     result = json.loads((run_dir / "vehicle_result.json").read_text())
     kinds = [e[1] for e in result["events"]]
     assert kinds.count("safe_stop") == 1 and "resume" in kinds
-    t_stop = next(e[0] for e in result["events"] if e[1] == "safe_stop") / 1e6
+    stop = next(e for e in result["events"] if e[1] == "safe_stop")
+    t_stop = stop[0] / 1e6
     t_resume = next(e[0] for e in result["events"] if e[1] == "resume") / 1e6
-    assert 3.0 < t_stop < 4.5 and t_resume > t_stop
+    # killed at t ≥ 3 s (the trajectory file is flushed once a second, so up to ~1 s later on
+    # a loaded machine), restarted at t ≥ 7 s; the watchdog fires on the first 10 ms tick
+    # more than 0.5 s after the last valid uplink message (the event says how long)
+    assert 3.0 < t_stop < 7.0 and t_resume > t_stop
+    silent_ms = int(re.search(r"no valid uplink message for (\d+) ms", stop[2]).group(1))
+    assert 500 < silent_ms <= 510
     import numpy as np
 
     d = np.genfromtxt(run_dir / "vehicle_traj.csv", delimiter=",", names=True)

@@ -5,6 +5,10 @@ call, 100 Hz inputs) in one process and reports the realtime factor: simulated s
 per wall second. Side by side in the same run it measures the plant alone (compiled C),
 the plant with the track lookups a vehicle node needs (μ under each wheel, wind), and the
 plant through CasADi's interpreter, and prints their ratios.
+
+``srpt bench proxy`` sends vehicle states through a wall-clock proxy over Zenoh on
+loopback and prints how late they arrive against their send time plus the applied delay
+(:mod:`tools.proxy_accuracy`).
 """
 
 from __future__ import annotations
@@ -41,6 +45,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="run folders (default: a temporary folder, removed afterwards)")
     br.add_argument("--json", action="store_true", help="print the figures as JSON")
     br.set_defaults(func=bench_run)
+    bx = bsub.add_parser("proxy", help="wall-clock delivery accuracy of the delay proxy over "
+                         "Zenoh on loopback")
+    bx.add_argument("--delay", default="paper", help="link preset or file whose downlink is "
+                    "used (default paper)")
+    bx.add_argument("--n", type=int, default=400, help="messages (default 400)")
+    bx.add_argument("--rate-hz", type=float, default=100.0, help="send rate (default 100)")
+    bx.add_argument("--json", action="store_true", help="print the figures as JSON")
+    bx.set_defaults(func=bench_proxy)
 
 
 def _time_plant(plant, sim_seconds: float, env_of=None, repeat: int = 3) -> float:
@@ -168,4 +180,26 @@ def bench_run(args: argparse.Namespace) -> int:
         if "zenoh_vs_inprocess" in result:
             print(f"zenoh / inprocess: {result['zenoh_vs_inprocess']:.2f} overall, "
                   f"{result['zenoh_vs_inprocess_loop']:.2f} in the loop")
+    return 0
+
+
+def bench_proxy(args: argparse.Namespace) -> int:
+    """Lateness of wall-clock deliveries: arrival − (send + the delay the proxy applied)."""
+    from tools.proxy_accuracy import measure_wall_delivery
+
+    res = measure_wall_delivery(args.delay, n=args.n, rate_hz=args.rate_hz)
+    out = dict(res.summary(), delay=args.delay, rate_hz=args.rate_hz,
+               applied_delay_ms_mean=float(res.delay_ms.mean()))
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    sch = out["scheduler_late_ms"]
+    print(f"{out['arrived']} of {out['n']} frames arrived{'' if out['intact'] else ' (CORRUPTED)'}"
+          f", applied delay {out['applied_delay_ms_mean']:.1f} ms mean ({args.delay} downlink)")
+    print(f"lateness over Zenoh loopback: p50 {out['late_ms_p50']:.3f} ms, p99 "
+          f"{out['late_ms_p99']:.3f} ms, max {out['late_ms_max']:.3f} ms, min "
+          f"{out['late_ms_min']:.3f} ms")
+    if sch:
+        print(f"of which the proxy's scheduler (publish - due): p50 {sch['p50']:.3f} ms, p99 "
+              f"{sch['p99']:.3f} ms, max {sch['max']:.3f} ms")
     return 0
