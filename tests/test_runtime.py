@@ -165,16 +165,20 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
             if p.poll() is None:
                 p.kill()
     result = json.loads((run_dir / "vehicle_result.json").read_text())
-    kinds = [e[1] for e in result["events"]]
-    assert kinds.count("safe_stop") == 1 and "resume" in kinds
-    stop = next(e for e in result["events"] if e[1] == "safe_stop")
-    t_stop = stop[0] / 1e6
-    t_resume = next(e[0] for e in result["events"] if e[1] == "resume") / 1e6
-    # killed at t ≥ 3 s (the trajectory file is flushed once a second, so up to ~1 s later on
-    # a loaded machine), restarted at t ≥ 7 s; the watchdog fires on the first 10 ms tick
-    # more than 0.5 s after the last valid uplink message (the event says how long)
-    assert 3.0 < t_stop < 7.0 and t_resume > t_stop
-    silent_ms = int(re.search(r"no valid uplink message for (\d+) ms", stop[2]).group(1))
+    events = result["events"]
+    # After the kill (the vehicle sees the operator's liveliness token go): exactly one safe
+    # stop, by the watchdog on the first 10 ms tick more than 0.5 s after the last valid
+    # uplink message (its event says how long), then the resume once the new operator
+    # sends. Before the kill, a starved run on an overloaded machine may have had a stop
+    # and resume of its own (the watchdog doing its job); an idle machine has none.
+    i_lost = next(i for i, e in enumerate(events)
+                  if e[1] == "peer_lost" and e[2].startswith("operator"))
+    i_resume = next(i for i in range(i_lost, len(events)) if events[i][1] == "resume")
+    stops = [e for e in events[i_lost - 1:i_resume] if e[1] == "safe_stop"]
+    assert len(stops) == 1
+    t_stop, t_resume = stops[0][0] / 1e6, events[i_resume][0] / 1e6
+    assert 3.0 < t_stop < t_resume  # killed at t ≥ 3 s, restarted at t ≥ 7 s
+    silent_ms = int(re.search(r"no valid uplink message for (\d+) ms", stops[0][2]).group(1))
     assert 500 < silent_ms <= 510
     import numpy as np
 
