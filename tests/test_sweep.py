@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -183,6 +184,22 @@ def test_rerun_skips_finished_points(serial, monkeypatch):
     monkeypatch.setattr(sw, "run_point", lambda p: calls.append(p) or {})
     again = sw.run_sweep(parse_spec(SMALL), out, workers=0, progress=False)
     assert calls == [] and again == rows
+
+
+def test_rows_carry_the_code_version_and_a_resume_by_other_code_says_so(serial, tmp_path,
+                                                                      monkeypatch, capsys):
+    out, rows = serial
+    assert {r["code_version"] for r in rows} == {sw.code_version()}
+    assert sw.code_version().startswith("0.") and sw.is_wall_column("code_version")
+    shutil.copytree(out, tmp_path / "copy")
+    monkeypatch.setattr(sw, "code_version", lambda: "9.9.9")
+    calls = []
+    monkeypatch.setattr(sw, "run_point", lambda p: calls.append(p) or {})
+    again = sw.run_sweep(parse_spec(SMALL), tmp_path / "copy", workers=0, progress=False)
+    assert calls == [] and [r["point_id"] for r in again] == [r["point_id"] for r in rows]
+    err = capsys.readouterr().err
+    assert f"{len(rows)} finished point(s)" in err and "computed by other code" in err
+    assert "now 9.9.9" in err
 
 
 def test_resume_after_an_interruption(tmp_path, monkeypatch):

@@ -46,17 +46,21 @@ Rows
 point (dotted keys: ``mode``, ``seed``, ``operator.k1_radpm``, ``downlink.delay.loc_s``, ...),
 then the summary flattened: ``completed``, ``dy_max_m``, ``dy_rms_m``, per region
 ``A_dy_max_m``, ``A_dy_rms_m``, ``A_v_mean_mps``, ..., ``msg_*``, ``nmpc_*`` counts, ``ekf_*``
-(EKF runs; None otherwise), and the machine-dependent columns (:func:`is_wall_column`).
+(EKF runs; None otherwise), and the machine-dependent columns (:func:`is_wall_column`),
+among them ``code_version`` (:func:`code_version`): a resumed sweep keeps finished points
+computed by other code, and says so on stderr.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
 import shutil
 import socket
+import subprocess
 import sys
 import time
 import traceback
@@ -77,8 +81,33 @@ __all__ = ["SweepSpec", "load_spec", "preset_names", "run_sweep", "run_point", "
 WALL_COLUMNS = ("wall_time_s", "realtime_factor", "loop_wall_time_s", "loop_realtime_factor",
                 "nmpc_solve_ms_p50", "nmpc_solve_ms_p99", "nmpc_solve_ms_max",
                 "nmpc_deadline_misses", "point_wall_s",
-                "worker", "finished_unix_s", "attempt")
+                "worker", "finished_unix_s", "attempt", "code_version")
 """Row columns that depend on the machine and the moment, not on the point's settings."""
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """The emulator's version: the package version, plus the git commit (``+dirty`` with
+    uncommitted changes) when it runs from a checkout. Recorded in every row, so that
+    results computed by other code are recognised when a sweep is resumed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        v = version("srpt-teleop")
+    except PackageNotFoundError:
+        v = "unknown"
+    root = Path(__file__).resolve().parent.parent
+    if (root / ".git").exists():
+        try:
+            def git(*args):
+                return subprocess.run(["git", "-C", str(root), *args], capture_output=True,
+                                      text=True, timeout=5).stdout.strip()
+            commit = git("rev-parse", "--short=12", "HEAD")
+            if commit:
+                v += f"+{commit}" + ("+dirty" if git("status", "--porcelain", "-uno") else "")
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return v
 
 
 def is_wall_column(name: str) -> bool:
@@ -214,6 +243,7 @@ def run_point(point: dict[str, Any]) -> dict[str, Any]:
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     row["finished_unix_s"] = time.time()
     row["attempt"] = point.get("attempt", 0)
+    row["code_version"] = code_version()
     return row
 
 
@@ -494,6 +524,14 @@ def run_sweep(spec: SweepSpec | str | Path, out_dir: str | Path, *, workers: int
     rows = {pid: r for pid, r in read_rows(store.jsonl).items() if pid in order}
     todo = [_task(p, spec, out, transport) for p in points
             if rows.get(p.point_id, {}).get("status") != "ok"]
+    other = sorted({r.get("code_version") or "unrecorded" for r in rows.values()
+                    if r.get("status") == "ok"} - {code_version()})
+    if other:
+        n_other = sum(r.get("status") == "ok" and r.get("code_version") != code_version()
+                      for r in rows.values())
+        print(f"srpt sweep: {n_other} finished point(s) in {out} were computed by other code "
+              f"({', '.join(other)}; now {code_version()}); they are kept, not rerun — use a "
+              f"new folder to recompute them", file=sys.stderr)
 
     def ordered() -> list[dict]:
         return sorted(rows.values(), key=lambda r: order[r["point_id"]])
