@@ -160,7 +160,20 @@ FORCE = _Float(-_FORCE_N, _FORCE_N)
 
 
 # --- messages ------------------------------------------------------------------------------
-_CHECKS: dict[type, tuple] = {}  # per class: (field, label, check) for fast validation
+_CHECKS: dict[type, tuple] = {}  # per class: (field, label, check, fast) for validation
+
+
+def _fast_path(spec) -> tuple | None:
+    """(exact type, lo, hi) of a value that ``spec.check`` would return unchanged, or None.
+
+    A float field holding a float in range (NaN and ±inf fail the range test) and an int
+    field holding an int in range (a bool is not ``type(v) is int``) need no call to the
+    check; anything else goes through it, which normalises or raises with the reason."""
+    if isinstance(spec, _Float):
+        return float, spec.lo, spec.hi
+    if isinstance(spec, _Int):
+        return int, spec.lo, spec.hi
+    return None
 
 
 @dataclass(frozen=True)
@@ -176,12 +189,15 @@ class Message:
         checks = _CHECKS.get(type(self))
         if checks is None:
             checks = _CHECKS[type(self)] = tuple(
-                (f.name, f"{self.TYPE}.{f.name}", f.metadata["spec"].check)
+                (f.name, f"{self.TYPE}.{f.name}", f.metadata["spec"].check,
+                 _fast_path(f.metadata["spec"]))
                 for f in dataclasses.fields(self))
-        for name, label, check in checks:
-            value = check(label, getattr(self, name))
+        for name, label, check, fast in checks:
+            value = getattr(self, name)
+            if fast is not None and type(value) is fast[0] and fast[1] <= value <= fast[2]:
+                continue
             # keep the normalised value (int -> float in float fields, a copy of a map)
-            object.__setattr__(self, name, value)
+            object.__setattr__(self, name, check(label, value))
 
 
 @dataclass(frozen=True)
