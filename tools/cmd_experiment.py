@@ -61,8 +61,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _case_label(row: dict) -> str:
-    ns = f" n{row['noise_set']}" if row.get("mode") == "srpt-ekf" and row.get("noise_set") else ""
-    return f"{row.get('mode')}{ns}, {row.get('delay')} ({row['point_id']})"
+    """A sweep row's case as the report labels it: "srpt-ekf n3, paper (p…)"."""
+    from tools.report import delay_name, mode_name
+
+    return f"{mode_name(row)}, {delay_name(row)} ({row['point_id']})"
 
 
 def run_experiment(args: argparse.Namespace) -> int:
