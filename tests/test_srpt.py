@@ -463,3 +463,26 @@ def test_srpt_on_the_ekf_estimate_with_noise_set_5(out_dir, plant):
     straight = (traj["s_m"] > 70) & (traj["s_m"] < 75)
     assert np.mean(traj["speed_mps"][straight]) == pytest.approx(V_REF / 1.05, rel=0.02)
     assert np.max(np.abs(traj["est_x_m"] - traj["x_m"])) > 0.5  # x, y drift: unobservable
+
+
+def test_move_blocking_holds_each_input_over_its_block_and_validates():
+    """The plan's inputs are constant within each block of ``input_blocks``, the states and
+    the speed bound stay on every node, and bad blocks are refused with the rule."""
+    p = NmpcParams(input_blocks=(1, 1, 2, 2, 2, 3, 3, 3, 3))
+    nmpc = Nmpc(p=p)
+    x0 = nmpc_x0(initial_state(V_REF))
+    state = NmpcState()
+    for _ in range(3):
+        state, res = nmpc.solve(state, x0, (6.1, 0.5, 0.15), V_REF, DT_NMPC)
+        assert res.status == "ok"
+    assert state.w.shape == (2, p.n_steps) and state.z.shape == (7, p.n_steps + 1)
+    start = 0
+    for n in p.blocks:
+        block = state.w[:, start:start + n]
+        assert np.all(block == block[:, :1])
+        start += n
+    assert np.all(state.z[3, 1:] <= V_REF + 1e-6)
+    assert NmpcParams(input_blocks=()).blocks == (1,) * 20
+    for bad in ((2,) * 9, (0, 20), (2.5,) * 8):
+        with pytest.raises(ValueError, match="input_blocks"):
+            NmpcParams(input_blocks=bad)

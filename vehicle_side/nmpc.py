@@ -8,12 +8,13 @@ force curves use the paper's cornering stiffness (Table ``vehicleParameters``) a
 μ m_axle g as peak, the same shape factor as the plant's tyres (:mod:`vehicle_side.tyre`).
 
 Optimal control problem, horizon ``horizon_s`` = 1 s in ``n_steps`` = 20 intervals, RK4 with
-``substeps`` per interval::
+``substeps`` per interval, the inputs move-blocked [3] (``input_blocks``: one input pair per
+two intervals, 20 unknowns instead of 40)::
 
     min  Σ_k (v_k − V_ref)²/σ_v² + δ̇_k²/σ_δ̇² + a_k²/σ_a² + e_lat,k²/σ_path²   (each / N)
          + e_lon,N²/σ_lon² + e_lat,N²/σ_lat² + e_ψ,N²/σ_ψ²
     s.t. x_{k+1} = F(x_k, u_k),  x_0 = x̂,  |δ̇| ≤ 20 °/s,  −3 ≤ a ≤ 1 m/s²,
-         v_k ≤ max(V_ref, v̂_x + a_min t_k / 2),  |δ_k| ≤ δ_max
+         v_k ≤ max(V_ref, v̂_x + a_min t_k / 2),  |δ_k| ≤ δ_max,  u_k = u_b(k) (block b(k))
 
 where (e_lon, e_lat, e_ψ) is the predicted pose expressed in the reference pose's frame and
 the speed bound is relaxed along a braking envelope when the car starts above V_ref (an
@@ -31,16 +32,20 @@ Solver: one real-time iteration (Gauss–Newton SQP step, [1]) per call from the
 solution shifted by the call period (warm start). The QP is condensed onto the 2N inputs
 (:func:`condensed_linearisation`: single shooting, the state sensitivities propagated
 stage by stage) and solved by a dense active-set solver, DAQP [2] by default (qpOASES
-selectable), through CasADi's ``conic``; linearisation and QP form one CasADi Function
-called through ``Function.buffer()`` (no DM conversions), the linearisation compiled to
-C and cached (:mod:`common.casadi_cache`). Measured on this machine: 0.24 ms median per
-solve (0.37 ms p99 over a lap) against 1.0 ms for the multiple-shooting formulation with
-HPIPM that came before, whose PyPI build runs BLASFEO's generic target (~50 µs per
-interior-point iteration). Every solve is checked by its KKT conditions (the solver's
-status is not available through a buffer call, :meth:`Nmpc._accept`): on a failure (or a
-non-finite result) the controller returns the previous plan, shifted — the fallback — and
-after ``max_failures`` consecutive failures it reports ``"stop"`` so the vehicle stops
-safely.
+selectable), through CasADi's ``conic``; bounds, linearisation and QP form one CasADi
+Function of (U, P) called through ``Function.buffer()`` (no DM conversions), the
+linearisation compiled to C and cached (:mod:`common.casadi_cache`). Measured on this
+machine (2000 solves replayed from a lap): 88 µs per solve with the move blocking against
+160 µs without it (the QP: 14 against 38 µs; the Hessian JᵀJ, a quarter), and 0.24 ms
+for the unblocked solve with its earlier Python path; 1.0 ms for the multiple-shooting
+formulation with HPIPM that came before, whose PyPI build runs BLASFEO's generic target
+(~50 µs per interior-point iteration). The blocking tracks the lap a little better, not
+worse (max |ΔY| 0.358 against 0.368 m, paper delay; a guess at why: a first input held
+over 100 ms instead of 50 makes the plan less eager). Every solve is checked by its KKT
+conditions (the solver's status is not available through a buffer call,
+:meth:`Nmpc._accept`): on a failure (or a non-finite result) the controller returns the
+previous plan, shifted — the fallback — and after ``max_failures`` consecutive failures it
+reports ``"stop"`` so the vehicle stops safely.
 
 References
 ----------
@@ -48,6 +53,8 @@ References
    optimization in optimal feedback control", SIAM J. Control Optim. 43(5), 2005.
 .. [2] D. Arnström, A. Bemporad, D. Axehill, "A dual active-set solver for embedded
    quadratic programming using recursive LDLᵀ updates", IEEE TAC 67(8), 2022.
+.. [3] R. Cagienard, P. Grieder, E. C. Kerrigan, M. Morari, "Move blocking strategies in
+   receding horizon control", J. Process Control 17(6), 2007.
 """
 
 from __future__ import annotations
@@ -117,6 +124,11 @@ class NmpcParams:
     accel_min_mps2: float = -3.0
     accel_max_mps2: float = 1.0
     steer_max_rad: float = math.radians(35.0)
+    input_blocks: tuple[int, ...] = (2,) * 10
+    """Move blocking: how many consecutive intervals share one input (δ̇, a), first block
+    first; the blocks cover the horizon (sum = ``n_steps``). The states, the stage costs
+    and the state constraints stay on all ``n_steps`` nodes; only the QP's unknowns are
+    fewer (2 per block). ``()`` is one block per interval."""
     regularization: float = 1e-4
     """Levenberg–Marquardt term added to the Gauss–Newton Hessian (the input weights
     already make it positive definite; this keeps it well conditioned when σ's grow)."""
@@ -138,6 +150,10 @@ class NmpcParams:
             raise ValueError("NmpcParams: n_steps ≥ 2, substeps ≥ 1, max_failures ≥ 1")
         if not self.accel_min_mps2 < 0:
             raise ValueError("NmpcParams.accel_min_mps2 must be negative")
+        blocks = self.blocks
+        if any(int(b) != b or b < 1 for b in blocks) or sum(blocks) != self.n_steps:
+            raise ValueError(f"NmpcParams.input_blocks {self.input_blocks!r}: positive "
+                             f"integers summing to n_steps = {self.n_steps}")
         if self.qp_solver not in QP_OPTIONS:
             raise ValueError(f"NmpcParams.qp_solver {self.qp_solver!r}: one of "
                              f"{list(QP_OPTIONS)}")
@@ -145,6 +161,15 @@ class NmpcParams:
     @property
     def dt_s(self) -> float:
         return self.horizon_s / self.n_steps
+
+    @property
+    def blocks(self) -> tuple[int, ...]:
+        """Intervals per input block (:attr:`input_blocks`; one each if empty)."""
+        return tuple(self.input_blocks) or (1,) * self.n_steps
+
+    def block_of_interval(self) -> np.ndarray:
+        """Index of the input block each of the ``n_steps`` intervals belongs to."""
+        return np.repeat(np.arange(len(self.blocks)), self.blocks)
 
 
 def single_track(vp: VehicleParams, p: NmpcParams, z, w):
@@ -196,18 +221,23 @@ def discrete_model(vp: VehicleParams, p: NmpcParams) -> ca.Function:
 def condensed_linearisation(vp: VehicleParams, p: NmpcParams) -> ca.Function:
     """``lin(U, P) -> (H, g, C, c, cost, Z, S)``: the Gauss–Newton QP of one RTI, condensed.
 
-    ``U`` = [δ̇_0, a_0, …, δ̇_{N−1}, a_{N−1}], ``P`` = [x̂ (NX), x_ref, y_ref, ψ_ref, V_ref].
+    ``U`` = [δ̇_0, a_0, …, δ̇_{B−1}, a_{B−1}], one pair per input block
+    (:attr:`NmpcParams.input_blocks`), ``P`` = [x̂ (NX), x_ref, y_ref, ψ_ref, V_ref].
     The states are simulated from x̂ (single shooting); their sensitivities S_k = ∂x_k/∂U
-    are propagated stage by stage, S_{k+1} = A_k S_k + B_k E_k with the interval's Jacobians
-    A_k, B_k, so that the QP in ΔU alone is formed without expanding the whole horizon
-    symbolically (that would be 40 forward sweeps through 40 RK4 steps). Outputs: the dense
+    are propagated stage by stage, S_{k+1} = A_k S_k + B_k E_b(k) with the interval's
+    Jacobians A_k, B_k and E_b(k) selecting the block interval k belongs to, so that the QP
+    in ΔU alone is formed without expanding the whole horizon symbolically (that would be
+    one forward sweep per unknown through all the RK4 steps). Outputs: the dense
     Gauss–Newton Hessian ``H`` = JᵀJ + diag(w_u²) + λI and gradient ``g`` = JᵀR + w_u²⊙U of
-    the least-squares cost (the input-effort residuals w_u⊙U are linear), the state
-    constraint rows ``C`` = ∂c/∂U and values ``c`` = [δ_1, v_x,1, …, δ_N, v_x,N], the cost
-    RᵀR, the simulated states ``Z`` (NX × N+1, x̂ first) and ``S`` (NX·N × NU·N: S_1 … S_N
-    stacked) for the linear prediction of the plan after the step.
+    the least-squares cost (the input-effort residuals w_u⊙U are linear; a block of n
+    intervals weighs n/N, as n separate intervals would), the state constraint rows
+    ``C`` = ∂c/∂U and values ``c`` = [δ_1, v_x,1, …, δ_N, v_x,N], the cost RᵀR, the
+    simulated states ``Z`` (NX × N+1, x̂ first) and ``S`` (NX·N × 2B: S_1 … S_N stacked)
+    for the linear prediction of the plan after the step.
     """
-    N, nu = p.n_steps, NU * p.n_steps
+    N = p.n_steps
+    owner = p.block_of_interval()
+    nu = NU * len(p.blocks)
     F = discrete_model(vp, p)
     xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
     x1 = F(xs, us)
@@ -225,16 +255,19 @@ def condensed_linearisation(vp: VehicleParams, p: NmpcParams) -> ca.Function:
                         (xs[NS.YAW] - pr) / p.sigma_yaw_rad)
     stage_res = ca.Function("nmpc_r_stage", [xs, ps], [r_stage, ca.jacobian(r_stage, xs)])
     term_res = ca.Function("nmpc_r_term", [xs, ps], [r_term, ca.jacobian(r_term, xs)])
-    # input effort residuals are linear: w_u ⊙ U
-    w_u = np.tile([scale / p.sigma_steer_rate_radps, scale / p.sigma_accel_mps2], N)
+    # input effort residuals are linear: w_u ⊙ U, a block weighted by its share of N
+    w_u = np.concatenate([math.sqrt(n / N) * np.array([1.0 / p.sigma_steer_rate_radps,
+                                                      1.0 / p.sigma_accel_mps2])
+                          for n in p.blocks])
 
     U, P = ca.MX.sym("U", nu), ca.MX.sym("P", NX + 4)
     x, S = P[:NX], ca.MX(NX, nu)
     res, jac, cons, cons_jac, states, sens = [], [], [], [], [x], []
     for k in range(N):
-        x, A, B = interval(x, U[k * NU:(k + 1) * NU])
+        b = int(owner[k])
+        x, A, B = interval(x, U[b * NU:(b + 1) * NU])
         S = ca.mtimes(A, S)
-        S = ca.horzcat(S[:, :k * NU], S[:, k * NU:(k + 1) * NU] + B, S[:, (k + 1) * NU:])
+        S = ca.horzcat(S[:, :b * NU], S[:, b * NU:(b + 1) * NU] + B, S[:, (b + 1) * NU:])
         r, Jx = stage_res(x, P)
         res.append(r)
         jac.append(ca.mtimes(Jx, S))
@@ -330,31 +363,39 @@ class Nmpc:
     # -- construction ----------------------------------------------------------------------
     def _build(self) -> None:
         p, N = self.p, self.N
-        nu, nc = NU * N, 2 * N
+        nb = len(p.blocks)
+        nu, nc = NU * nb, 2 * N
         lin = compile_cached(condensed_linearisation(self.vp, p),
                              key=self.vp.digest() + repr(replace(p, qp_solver="daqp")))
         qp = ca.conic("nmpc_qp", p.qp_solver,
                       {"h": ca.Sparsity.dense(nu, nu), "a": ca.Sparsity.dense(nc, nu)},
                       dict(QP_OPTIONS[p.qp_solver], error_on_fail=False))
-        # one Function for linearisation + QP, called through its buffer: no DM conversions
+        # one Function for bounds, linearisation and QP, called through its buffer: two
+        # input arrays, no DM conversions
         U, P = ca.MX.sym("U", nu), ca.MX.sym("P", NX + 4)
-        lbu, ubu = ca.MX.sym("lbu", nu), ca.MX.sym("ubu", nu)
-        lbc, ubc = ca.MX.sym("lbc", nc), ca.MX.sym("ubc", nc)
+        lbu = np.tile([-p.steer_rate_max_radps, p.accel_min_mps2], nb)
+        ubu = np.tile([p.steer_rate_max_radps, p.accel_max_mps2], nb)
+        lbc = np.tile([-p.steer_max_rad, -np.inf], N)
+        # V_x ≤ V_ref; from above V_ref (an estimate a few % high, a lowered cap) relaxed to
+        # a braking envelope at half of a_min, which the QP can always meet
+        t_nodes = p.dt_s * np.arange(1, N + 1)  # time of x_1 … x_N
+        v_cap = ca.fmax(P[NX + 3], P[NS.VX] + 0.5 * p.accel_min_mps2 * t_nodes)
+        ubc = ca.vec(ca.vertcat(ca.DM.ones(1, N) * p.steer_max_rad, v_cap.T))
         H, g, C, c, cost, Z, S = lin(U, P)
         bounds = (lbu - U, ubu - U, lbc - c, ubc - c)
         sol = qp(h=H, g=g, a=C, lbx=bounds[0], ubx=bounds[1], lba=bounds[2], uba=bounds[3])
         du = sol["x"]
         Zp = Z + ca.horzcat(ca.MX(NX, 1), ca.reshape(ca.mtimes(S, du), NX, N))
         kkt = kkt_check(du, sol["lam_x"], sol["lam_a"], H, g, C, *bounds)
-        rti = ca.Function("nmpc_rti", [U, P, lbu, ubu, lbc, ubc], [du, kkt, cost, Zp],
-                          ["U", "P", "lbu", "ubu", "lbc", "ubc"], ["du", "kkt", "cost", "Z"])
+        rti = ca.Function("nmpc_rti", [U, P], [du, kkt, cost, Zp],
+                          ["U", "P"], ["du", "kkt", "cost", "Z"])
         self._rti = FastFunction(rti)
-        self._lbu = np.tile([-p.steer_rate_max_radps, p.accel_min_mps2], N)
-        self._ubu = np.tile([p.steer_rate_max_radps, p.accel_max_mps2], N)
-        self._lbc = np.tile([-p.steer_max_rad, -np.inf], N)
-        self._ubc_steer = np.tile([p.steer_max_rad, 0.0], N)
-        self._vx_rows = np.arange(1, nc, 2)
-        self._t_nodes = p.dt_s * np.arange(1, N + 1)  # time of x_1 … x_N
+        self._params = np.zeros(NX + 4)
+        # block values ↔ the interval grid: expand (NU × B → NU × N) and average back
+        owner = p.block_of_interval()
+        self._expand = (owner[None, :] == np.arange(nb)[:, None]).astype(float)  # B × N
+        self._average = self._expand.T / np.asarray(p.blocks, dtype=float)  # N × B
+        self._warm_maps: dict[float, np.ndarray] = {}
 
     # -- helpers ---------------------------------------------------------------------------
     def shifted(self, state: NmpcState, dt_s: float) -> NmpcState:
@@ -365,10 +406,24 @@ class Nmpc:
         both = _shift_columns(both, max(dt_s, 0.0) / self.p.dt_s)
         return replace(state, z=both[:NX], w=both[NX:, :-1])
 
+    def _warm_start(self, w: np.ndarray, dt_s: float) -> np.ndarray:
+        """The QP's unknowns from the previous plan's inputs ``w`` (NU × N) moved on by
+        ``dt_s``: interpolated as :meth:`shifted` does, then averaged over each block —
+        one product with a matrix cached per shift (the call period is nearly always the
+        same)."""
+        steps = max(dt_s, 0.0) / self.p.dt_s
+        m = self._warm_maps.get(steps)
+        if m is None:
+            if len(self._warm_maps) > 64:
+                self._warm_maps.clear()
+            shift = _shift_columns(np.eye(self.N), steps)  # row i: interval i, shifted
+            m = self._warm_maps[steps] = shift @ self._average
+        return (w @ m).T.ravel()
+
     def _accept(self, kkt: np.ndarray) -> bool:
         """Status check of a QP solution from its KKT residuals (:func:`kkt_check`; the
         solver's own status is not available through a buffer call)."""
-        probe, primal, stationarity, comp = (float(v) for v in kkt)
+        probe, primal, stationarity, comp = kkt.tolist()
         return (math.isfinite(probe) and primal <= KKT_TOL and stationarity <= KKT_TOL
                 and comp <= 0.0)
 
@@ -378,27 +433,23 @@ class Nmpc:
               ) -> tuple[NmpcState, NmpcResult]:
         """One real-time iteration towards ``ref_xyyaw`` from the measured state ``x0``."""
         t0 = time.perf_counter()
-        p, N = self.p, self.N
-        x0 = np.asarray(x0, dtype=float)
-        xr, yr, yaw_r = (float(v) for v in ref_xyyaw)
-        yaw_r = x0[NS.YAW] + math.remainder(yaw_r - x0[NS.YAW], 2 * math.pi)  # nearest branch
-        v_ref = max(float(v_ref_mps), 0.0)
-        warm = self.shifted(state, dt_since_last_s)
-        cold = warm.w is None
-        u = np.zeros(NU * N) if cold else warm.w.T.ravel()
-        params = np.concatenate([x0, [xr, yr, yaw_r, v_ref]])
-        ubc = self._ubc_steer.copy()
-        # V_x ≤ V_ref; from above V_ref (an estimate a few % high, a lowered cap) relaxed to
-        # a braking envelope at half of a_min, which the QP can always meet
-        ubc[self._vx_rows] = np.maximum(
-            v_ref, float(x0[NS.VX]) + 0.5 * p.accel_min_mps2 * self._t_nodes)
-        lbu, ubu, lbc = self._lbu, self._ubu, self._lbc
+        N = self.N
+        params = self._params
+        params[:NX] = x0
+        xr, yr, yaw_r = ref_xyyaw
+        params[NX] = xr
+        params[NX + 1] = yr
+        params[NX + 2] = params[NS.YAW] + math.remainder(yaw_r - params[NS.YAW], 2 * math.pi)
+        params[NX + 3] = max(float(v_ref_mps), 0.0)
+        cold = state.w is None
+        u = np.zeros(NU * len(self.p.blocks)) if cold else self._warm_start(state.w,
+                                                                            dt_since_last_s)
         ok = True
         cost = math.nan
         done = 0
         z = None
         for _ in range(3 if cold else 1):  # a cold start gets a few more iterations
-            du, kkt, cst, zp = self._rti(u, params, lbu, ubu, lbc, ubc)
+            du, kkt, cst, zp = self._rti(u, params)
             cost = float(cst[0])
             ok = self._accept(kkt)
             if not ok:
@@ -409,17 +460,19 @@ class Nmpc:
             done += 1
         elapsed = time.perf_counter() - t0
         if ok:
-            w = u.reshape(N, NU).T.copy()
-            new = NmpcState(z=z, w=w, failures=0)
-            return new, NmpcResult(float(w[0, 0]), float(w[1, 0]), "ok", elapsed, cost, z)
+            w = u.reshape(-1, NU).T @ self._expand
+            return (NmpcState(z=z, w=w, failures=0),
+                    NmpcResult(float(w[0, 0]), float(w[1, 0]), "ok", elapsed, cost, z))
         # fallback: the previous plan, shifted; after repeated failures, ask for a stop
+        warm = self.shifted(state, dt_since_last_s)
         failures = state.failures + 1
-        status = "stop" if failures >= p.max_failures else "fallback"
+        status = "stop" if failures >= self.p.max_failures else "fallback"
         if warm.w is not None:
             steer_rate, accel = float(warm.w[0, 0]), float(warm.w[1, 0])
             pred = warm.z
         else:
-            steer_rate, accel, pred = 0.0, p.accel_min_mps2, np.repeat(x0[:, None], N + 1,
-                                                                        axis=1)
+            x0 = np.array(params[:NX])
+            steer_rate, accel, pred = 0.0, self.p.accel_min_mps2, np.repeat(x0[:, None],
+                                                                             N + 1, axis=1)
         return (replace(warm, failures=failures),
                 NmpcResult(steer_rate, accel, status, elapsed, cost, pred))
