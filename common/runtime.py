@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import threading
 import time
+import weakref
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -64,29 +65,79 @@ class Delivered:
 
 
 class RunLog:
-    """Append-only msgpack log of what a node sent and received, flushed per record.
+    """Append-only msgpack log of what a node sent and received.
 
     Each record is ``[t_us, direction, key, payload_bytes]`` (direction "tx", "rx",
-    "rej" for a rejected payload with the reason as key, "evt" for node events). A
-    killed run leaves every complete record readable (:func:`read_log`).
+    "rej" for a rejected payload with the reason as key, "evt" for node events).
+
+    Records are gathered in memory and written to the file, whole records at a time, at
+    the first record after ``flush_interval_s`` of wall time since the last write (0: at
+    every record), when 64 KiB are pending, on :meth:`flush` (the node loop calls it before
+    it waits for its peers) and on :meth:`close` (also at garbage collection and interpreter
+    exit). A normal end or an exception therefore loses nothing; a killed process (SIGKILL)
+    loses at most the records of its last ``flush_interval_s`` of wall time; every record
+    in the file is complete except perhaps a last one cut by the kill, which
+    :func:`read_log` ignores.
     """
 
-    def __init__(self, path: Path | None):
-        self._f = open(path, "ab") if path else None  # noqa: SIM115 (kept open for appends)
+    FLUSH_INTERVAL_S = 0.1
+    """Default for ``flush_interval_s``, s of wall time."""
+    _MAX_PENDING = 1 << 16
+
+    def __init__(self, path: Path | None, flush_interval_s: float = FLUSH_INTERVAL_S):
+        self._f = open(path, "ab", buffering=0) if path else None  # noqa: SIM115 (kept open)
         self._lock = threading.Lock()
+        self._buf = bytearray()
+        self._interval = flush_interval_s
+        self._next_flush = time.monotonic() + flush_interval_s
+        self._pack = msgpack.Packer(use_bin_type=True).pack  # used under the lock only
+        if self._f is not None:
+            self._finalizer = weakref.finalize(self, _flush_file, self._f, self._buf)
 
     def write(self, t_us: int, direction: str, key: str, payload: bytes) -> None:
         if self._f is None:
             return
-        rec = msgpack.packb([int(t_us), direction, key, payload], use_bin_type=True)
         with self._lock:
-            self._f.write(rec)
-            self._f.flush()
+            buf = self._buf
+            buf += self._pack([int(t_us), direction, key, payload])
+            if len(buf) >= self._MAX_PENDING or time.monotonic() >= self._next_flush:
+                self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        if self._f is not None and self._buf:
+            _write_all(self._f, self._buf)
+            self._buf.clear()
+        self._next_flush = time.monotonic() + self._interval
+
+    def flush(self) -> None:
+        """Write the pending records to the file now."""
+        with self._lock:
+            self._flush_locked()
 
     def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
+        with self._lock:
+            if self._f is not None:
+                self._flush_locked()
+                self._finalizer.detach()
+                self._f.close()
+                self._f = None
+
+
+def _write_all(f, data: bytearray) -> None:
+    view = memoryview(data)
+    while view:
+        n = f.write(view)
+        view = view[n:]
+    view.release()
+
+
+def _flush_file(f, buf: bytearray) -> None:
+    """Finaliser of a :class:`RunLog` that was not closed: write what is pending."""
+    if not f.closed:
+        if buf:
+            _write_all(f, buf)
+            buf.clear()
+        f.close()
 
 
 def read_log(path: Path) -> list[tuple[int, str, str, bytes]]:
@@ -249,7 +300,8 @@ class Node(ABC):
         self.transport = transport
         self.run_id = run_id
         self.clock = clock
-        self.log = RunLog(log_path)
+        # wall clock: every record at once (real time, few records); virtual: batched
+        self.log = RunLog(log_path, 0.0 if clock == "wall" else RunLog.FLUSH_INTERVAL_S)
         self.wake = threading.Condition(threading.RLock())
         self.inboxes: dict[str, Inbox] = {}
         self.outboxes: dict[str, Outbox] = {}
@@ -443,6 +495,7 @@ def run_node(node: Node, timeout_s: float = 20.0, stop: threading.Event | None =
         else:
             with node.wake:
                 if not node.ready(t):
+                    node.log.flush()  # a kill while waiting loses no record
                     w0 = time.perf_counter()
                     while not node.ready(t):
                         if stop is not None and stop.is_set():

@@ -62,7 +62,8 @@ class ProxyNode:
         self.transport = transport
         self.run_id = run_id
         self.clock = clock
-        self.log = RunLog(log_path)
+        # wall clock: every record at once; virtual: batched (run_proxy flushes every 0.1 s)
+        self.log = RunLog(log_path, 0.0 if clock == "wall" else RunLog.FLUSH_INTERVAL_S)
         rng_down, rng_up = (np.random.default_rng(s)
                             for s in np.random.SeedSequence(seed).spawn(2))
         self.dirs = {keys.DOWN: _Direction("downlink", downlink, rng_down),
@@ -238,6 +239,7 @@ def run_proxy(proxy: ProxyNode, stop: threading.Event | None = None,
         if t_end is not None and time.monotonic() > t_end:
             break
         proxy.done.wait(0.1)
+        proxy.log.flush()  # records of a quiet spell reach the file, so a kill loses none
     if proxy.clock == "wall":  # let frames still in flight go out
         end = time.monotonic() + 2.0
         while proxy._heap and time.monotonic() < end:

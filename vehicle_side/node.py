@@ -82,6 +82,16 @@ def warm_up(cfg: RunConfig) -> None:
         step_10ms(EkfState.initial(x0, ep), ekf_input(0.0, 0.0), np.array([0, 0, 1.0, 0]), ep)
 
 
+_SX, _SY, _SYAW, _SU, _SV, _SR, _SSTEER = (int(i) for i in (S.X, S.Y, S.YAW, S.U, S.V, S.R,
+                                                          S.STEER))
+_YSTEER_RATE, _YAY = int(Y.STEER_RATE), int(Y.AY)
+
+
+def _cell(v):
+    """A trajectory value as the CSV writes it: a float as a Python float, else as is."""
+    return float(v) if isinstance(v, float) else v
+
+
 class VehicleNode(Node):
     """The car: plant, low-level control, watchdog and the downlink."""
 
@@ -159,10 +169,10 @@ class VehicleNode(Node):
         self._rows: list[tuple] = []
         self._y_last = np.zeros(N_OUTPUTS)
         self._traj_file = None
+        self._traj_lines: list[str] = []
         if out_dir:
             self._traj_file = open(out_dir / "vehicle_traj.csv", "w", newline="")  # noqa: SIM115
-            self._traj = csv.writer(self._traj_file)
-            self._traj.writerow(TRAJ_COLUMNS)
+            csv.writer(self._traj_file).writerow(TRAJ_COLUMNS)
 
     # -- schedule --------------------------------------------------------------------------
     def next_tick_us(self) -> int | None:
@@ -205,16 +215,19 @@ class VehicleNode(Node):
         if self.use_ekf:
             self._sense_and_estimate(t_us, y, accel)
             cost["ekf"] += time.perf_counter() - t3
-        beta = math.atan2(x_prev[S.V], max(abs(x_prev[S.U]), 0.01))
-        row = (t_us / 1e6, x_prev[S.X], x_prev[S.Y], x_prev[S.YAW], x_prev[S.U], x_prev[S.V],
-               x_prev[S.R], x_prev[S.STEER], y[Y.STEER_RATE], y[Y.AY], accel, steer_cmd,
-               proj.s_m, proj.dy_m, int(self.safe_stop), beta, y_prev[Y.FY_FRONT],
-               y_prev[Y.FY_REAR], *(float(v) for v in est))
+        # the row as Python floats (and the int safe_stop): the same values, and str() of
+        # each is what the csv module wrote of repr(float(v)) (or of the value itself)
+        xp, yl = x_prev.tolist(), y.tolist()
+        beta = math.atan2(xp[_SV], max(abs(xp[_SU]), 0.01))
+        row = (t_us / 1e6, xp[_SX], xp[_SY], xp[_SYAW], xp[_SU], xp[_SV], xp[_SR],
+               xp[_SSTEER], yl[_YSTEER_RATE], yl[_YAY], _cell(accel), _cell(steer_cmd),
+               _cell(proj.s_m), _cell(proj.dy_m), int(self.safe_stop), beta,
+               float(y_prev[Y.FY_FRONT]), float(y_prev[Y.FY_REAR]), *(float(v) for v in est))
         self._rows.append(row)
         if self._traj_file is not None:
-            self._traj.writerow([repr(float(v)) if isinstance(v, float) else v for v in row])
-            if len(self._rows) % 100 == 0:
-                self._traj_file.flush()
+            self._traj_lines.append(",".join(map(str, row)))
+            if len(self._traj_lines) == 100:  # as before: on disk every 100 rows (1 s)
+                self._write_traj()
         if t_us >= self._telemetry_next:
             self._telemetry(t_us, row)
             self._telemetry_next += self._telemetry_period_us
@@ -461,11 +474,27 @@ class VehicleNode(Node):
             "unplaceable_references": self.bad_refs,
         }
 
-    def finish(self) -> None:
-        super().finish()
+    def _write_traj(self) -> None:
+        """Write the pending trajectory rows (csv dialect excel: ``\\r\\n`` line ends)."""
+        if self._traj_lines:
+            self._traj_file.write("\r\n".join(self._traj_lines) + "\r\n")
+            self._traj_lines.clear()
+        self._traj_file.flush()
+
+    def _close_traj(self) -> None:
         if self._traj_file is not None:
+            self._write_traj()
             self._traj_file.close()
             self._traj_file = None
+
+    def close(self) -> None:
+        """Also after an exception: the trajectory rows so far reach the file."""
+        self._close_traj()
+        super().close()
+
+    def finish(self) -> None:
+        super().finish()
+        self._close_traj()
         if self.out_dir:
             (self.out_dir / "vehicle_result.json").write_text(
                 json.dumps(self.result(), indent=2) + "\n")
