@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -160,20 +162,47 @@ FORCE = _Float(-_FORCE_N, _FORCE_N)
 
 
 # --- messages ------------------------------------------------------------------------------
-_CHECKS: dict[type, tuple] = {}  # per class: (field, label, check, fast) for validation
+_VALIDATORS: dict[type, Callable[[dict], None]] = {}
+"""Per message class: a function that checks a dict of its field values in field order,
+normalising in place (int → float in float fields, a copy of a map) or raising the
+check's :class:`DecodeError`."""
 
 
-def _fast_path(spec) -> tuple | None:
-    """(exact type, lo, hi) of a value that ``spec.check`` would return unchanged, or None.
+def _validator(cls: type) -> Callable[[dict], None]:
+    """Generate the validation function of ``cls`` from its field specs.
 
-    A float field holding a float in range (NaN and ±inf fail the range test) and an int
-    field holding an int in range (a bool is not ``type(v) is int``) need no call to the
-    check; anything else goes through it, which normalises or raises with the reason."""
-    if isinstance(spec, _Float):
-        return float, spec.lo, spec.hi
-    if isinstance(spec, _Int):
-        return int, spec.lo, spec.hi
-    return None
+    Each field is tested inline for the common valid case — a value the spec's ``check``
+    would return unchanged: a float (int) in range in a float (int) field (NaN and ±inf
+    fail the range test, a bool is not ``type(v) is int``), a bool in a bool field, a
+    printable string of an allowed length (and choice), bytes of an allowed length;
+    anything else goes through ``check``, which normalises or raises with the reason, so
+    the values kept and the errors raised are those of calling ``check`` on every field.
+    """
+    ns: dict[str, Any] = {}
+    lines = ["def validate(d):"]
+    for i, f in enumerate(dataclasses.fields(cls)):
+        spec = f.metadata["spec"]
+        name, label = repr(f.name), repr(f"{cls.TYPE}.{f.name}")
+        ns[f"check{i}"] = spec.check
+        if isinstance(spec, _Float | _Int):
+            ns[f"lo{i}"], ns[f"hi{i}"] = spec.lo, spec.hi
+            tname = "float" if isinstance(spec, _Float) else "int"
+            ok = f"type(v) is {tname} and lo{i} <= v <= hi{i}"
+        elif isinstance(spec, _Bool):
+            ok = "type(v) is bool"
+        elif isinstance(spec, _Str):
+            ns[f"choices{i}"] = frozenset(spec.choices)
+            ok = (f"type(v) is str and len(v) <= {spec.max_len}"
+                  + (f" and v in choices{i}" if spec.choices else "") + " and v.isprintable()")
+        elif isinstance(spec, _Bytes):
+            ok = f"type(v) is bytes and len(v) <= {spec.max_len}"
+        else:
+            ok = "False"
+        lines.append(f"    v = d[{name}]")
+        lines.append(f"    if not ({ok}):")
+        lines.append(f"        d[{name}] = check{i}({label}, v)")
+    exec("\n".join(lines), ns)  # noqa: S102 (code generated from the field specs above)
+    return ns["validate"]
 
 
 @dataclass(frozen=True)
@@ -186,18 +215,12 @@ class Message:
     t_send_us: int = _f(TIME_US, "send time on the sender's clock, µs")
 
     def __post_init__(self):
-        checks = _CHECKS.get(type(self))
-        if checks is None:
-            checks = _CHECKS[type(self)] = tuple(
-                (f.name, f"{self.TYPE}.{f.name}", f.metadata["spec"].check,
-                 _fast_path(f.metadata["spec"]))
-                for f in dataclasses.fields(self))
-        for name, label, check, fast in checks:
-            value = getattr(self, name)
-            if fast is not None and type(value) is fast[0] and fast[1] <= value <= fast[2]:
-                continue
-            # keep the normalised value (int -> float in float fields, a copy of a map)
-            object.__setattr__(self, name, check(label, value))
+        cls = type(self)
+        validate = _VALIDATORS.get(cls)
+        if validate is None:
+            validate = _VALIDATORS[cls] = _validator(cls)
+        # the normalised values are kept (a frozen dataclass without slots: its __dict__)
+        validate(self.__dict__)
 
 
 @dataclass(frozen=True)
@@ -316,6 +339,25 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     for cls in (VehicleState, ReferencePose, SteerCommand, Clock, Telemetry, Event, Delivery)
 }
 _FIELDS = {t: {f.name: f for f in dataclasses.fields(c)} for t, c in MESSAGE_TYPES.items()}
+for _cls in MESSAGE_TYPES.values():
+    _VALIDATORS.setdefault(_cls, _validator(_cls))
+_HAS_MAP = frozenset(c for c in MESSAGE_TYPES.values()
+                     if any(isinstance(f.metadata["spec"], _ScalarMap)
+                            for f in dataclasses.fields(c)))
+"""Message types with a map field (a nested map may repeat a key: strict decoding)."""
+
+
+_PACKERS = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's packer (a Packer is not thread-safe; making one costs as much as
+    packing a small message)."""
+    try:
+        return _PACKERS.packer
+    except AttributeError:
+        _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+        return _PACKERS.packer
 
 
 def encode(msg: Message) -> bytes:
@@ -324,18 +366,29 @@ def encode(msg: Message) -> bytes:
     Raises :class:`DecodeError` if the bytes would exceed the size limit (only a telemetry
     map of long non-ASCII keys can), since no receiver would accept them.
     """
-    d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": msg.TYPE}
-    for name in _FIELDS[msg.TYPE]:
-        d[name] = getattr(msg, name)
-    data = msgpack.packb(d, use_bin_type=True)
-    if len(data) > _size_limit(msg.TYPE):
-        raise DecodeError(f"{msg.TYPE}: {len(data)} bytes encoded exceed the limit of "
-                          f"{_size_limit(msg.TYPE)}")
+    mtype = msg.TYPE
+    fields = _FIELDS[mtype]
+    values = msg.__dict__
+    if type(msg) is MESSAGE_TYPES[mtype] and len(values) == len(fields):
+        # a message's __dict__ holds its fields in field order (set so by __init__ and by
+        # decode), which is the order on the wire
+        d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": mtype, **values}
+    else:
+        d = {"v": SCHEMA_VERSION, "type": mtype}
+        for name in fields:
+            d[name] = getattr(msg, name)
+    data = _packer().pack(d)
+    if len(data) > _LIMITS[mtype]:
+        raise DecodeError(f"{mtype}: {len(data)} bytes encoded exceed the limit of "
+                          f"{_size_limit(mtype)}")
     return data
 
 
 def _size_limit(mtype: str) -> int:
     return MAX_MESSAGE_BYTES + FRAME_BYTES if mtype == "delivery" else MAX_MESSAGE_BYTES
+
+
+_LIMITS = {t: _size_limit(t) for t in MESSAGE_TYPES}
 
 
 def _unique_map(pairs: list[tuple[Any, Any]]) -> dict:
@@ -347,20 +400,42 @@ def _unique_map(pairs: list[tuple[Any, Any]]) -> dict:
     return d
 
 
-def decode(data: bytes | bytearray | memoryview) -> Message:
-    """The message in ``data``; :class:`DecodeError` with a reason if it is not valid."""
-    if not isinstance(data, bytes | bytearray | memoryview):
-        raise DecodeError(f"payload must be bytes, got {type(data).__name__}")
-    nbytes = memoryview(data).nbytes  # len() of a memoryview counts items, not bytes
-    if nbytes > MAX_MESSAGE_BYTES + FRAME_BYTES:
-        raise DecodeError(f"message of {nbytes} bytes exceeds the limit")
+_UNPACK_LIMITS = dict(raw=False, strict_map_key=True, use_list=True, max_str_len=4096,
+                      max_bin_len=MAX_MESSAGE_BYTES, max_array_len=1024, max_map_len=512,
+                      max_ext_len=0)
+def _map_len(data: bytes) -> int:
+    """Entries of the msgpack map at the start of ``data`` (-1: not a map header)."""
+    b = data[0]
+    if 0x80 <= b <= 0x8F:
+        return b & 0x0F
+    if b == 0xDE:
+        return int.from_bytes(data[1:3], "big")
+    if b == 0xDF:
+        return int.from_bytes(data[1:5], "big")
+    return -1
+
+
+def _unpack_fast(data: bytes) -> dict | None:
+    """The top-level map of ``data`` if msgpack reads one without error and it repeats no
+    key, else None.
+
+    Without ``object_pairs_hook`` (a Python call per map) msgpack silently keeps the last
+    copy of a repeated key; the map header's entry count tells whether the top-level map
+    had one. A nested map may still hide one: :func:`decode` trusts this result only for a
+    message whose fields all hold scalars, and only when it is valid.
+    """
     try:
-        d = msgpack.unpackb(
-            bytes(data), raw=False, strict_map_key=True, use_list=True,
-            max_str_len=4096,
-            max_bin_len=MAX_MESSAGE_BYTES, max_array_len=1024, max_map_len=512,
-            max_ext_len=0, object_pairs_hook=_unique_map,
-        )
+        d = msgpack.unpackb(data, **_UNPACK_LIMITS)
+    except Exception:  # noqa: BLE001 (the strict unpacking reports it)
+        return None
+    if type(d) is not dict or len(d) != _map_len(data):
+        return None
+    return d
+
+
+def _unpack_strict(data: bytes):
+    try:
+        return msgpack.unpackb(data, object_pairs_hook=_unique_map, **_UNPACK_LIMITS)
     except DecodeError:
         raise
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
@@ -369,6 +444,60 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
         raise DecodeError(
             f"not a valid msgpack message: {exc.__class__.__name__}: {detail}"
         ) from None
+
+
+def decode(data: bytes | bytearray | memoryview) -> Message:
+    """The message in ``data``; :class:`DecodeError` with a reason if it is not valid."""
+    if type(data) is bytes:
+        nbytes = len(data)
+    else:
+        if not isinstance(data, bytes | bytearray | memoryview):
+            raise DecodeError(f"payload must be bytes, got {type(data).__name__}")
+        nbytes = memoryview(data).nbytes  # len() of a memoryview counts items, not bytes
+    if nbytes > MAX_MESSAGE_BYTES + FRAME_BYTES:
+        raise DecodeError(f"message of {nbytes} bytes exceeds the limit")
+    if type(data) is not bytes:
+        data = bytes(data)
+    # Fast: unpack without the per-map hook; a valid message with scalar fields only is
+    # then exactly what the strict unpacking gives. Anything else (invalid, or a map in a
+    # field) is decoded again the strict way, which gives the result or the reason.
+    msg = _MEMO.get(data)
+    if msg is not None:  # the same bytes decoded a moment ago (by the proxy, in-process)
+        return msg
+    d = _unpack_fast(data) if nbytes else None
+    if d is not None:
+        try:
+            msg = _message(d, nbytes)
+        except DecodeError:
+            pass
+        else:
+            cls = type(msg)
+            if cls not in _HAS_MAP:
+                if cls is not Delivery:  # a frame is decoded once; what it wraps twice
+                    _remember(data, msg)
+                return msg
+    return _message(_unpack_strict(data), nbytes)
+
+
+_MEMO: dict[bytes, Message] = {}
+"""The last few messages decoded, by their bytes: decoding is a pure function of the
+bytes and a message without a map field is immutable, so equal bytes may share one. In one
+process the receiver of a delivery frame decodes the very bytes the proxy decoded."""
+_MEMO_SIZE = 32
+
+
+def _remember(data: bytes, msg: Message) -> None:
+    memo = _MEMO
+    memo[data] = msg
+    if len(memo) > _MEMO_SIZE:
+        try:  # another thread may be evicting too
+            del memo[next(iter(memo))]
+        except (KeyError, RuntimeError, StopIteration):
+            pass
+
+
+def _message(d, nbytes: int) -> Message:
+    """The message of an unpacked top-level object ``d`` (consumed)."""
     if not isinstance(d, dict):
         raise DecodeError(f"top level must be a map, got {type(d).__name__}")
     version = d.pop("v", None)
@@ -379,18 +508,24 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
     mtype = d.pop("type", None)
     if not isinstance(mtype, str) or mtype not in MESSAGE_TYPES:
         raise DecodeError(f"unknown message type {_show(mtype)}")
-    if nbytes > _size_limit(mtype):  # else the proxy could not wrap it in a delivery
+    if nbytes > _LIMITS[mtype]:  # else the proxy could not wrap it in a delivery
         raise DecodeError(f"{mtype}: message of {nbytes} bytes exceeds the limit of "
                           f"{_size_limit(mtype)}")
     fields = _FIELDS[mtype]
-    missing = [n for n in fields if n not in d]
-    if missing:
-        raise DecodeError(f"{mtype}: missing fields {missing}")
-    extra = [k for k in d if k not in fields]
-    if extra:
+    if d.keys() != fields.keys():
+        missing = [n for n in fields if n not in d]
+        if missing:
+            raise DecodeError(f"{mtype}: missing fields {missing}")
+        extra = [k for k in d if k not in fields]
         raise DecodeError(f"{mtype}: unknown fields {[str(k)[:32] for k in extra]}")
+    cls = MESSAGE_TYPES[mtype]
     try:
-        return MESSAGE_TYPES[mtype](**d)
+        # what the dataclass's __init__ and __post_init__ do, without their per-field
+        # calls: check the values in field order, then take them in field order
+        _VALIDATORS[cls](d)
+        msg = object.__new__(cls)
+        object.__setattr__(msg, "__dict__", {n: d[n] for n in fields})
+        return msg
     except DecodeError:
         raise
     except (TypeError, ValueError) as exc:  # defensive: construction must not leak others

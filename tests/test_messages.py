@@ -702,3 +702,86 @@ def test_wire_format_documents_every_field_of_every_type():
                if f.name not in {g.name for g in dataclasses.fields(Message)}]
         for name in own:
             assert f"| `{name}` |" in section, f"{cls.TYPE}.{name} not in its table"
+
+
+# --- the fast decoder against the strict reference ---------------------------------------
+def reference_decode(data: bytes):
+    """The decoder as first written: strict unpacking (a Python hook per map) and every
+    field's check called in field order. Returns the message or the reason text."""
+    try:
+        if len(data) > messages_mod.MAX_MESSAGE_BYTES + messages_mod.FRAME_BYTES:
+            raise DecodeError(f"message of {len(data)} bytes exceeds the limit")
+        d = messages_mod._unpack_strict(data)
+        if not isinstance(d, dict):
+            raise DecodeError(f"top level must be a map, got {type(d).__name__}")
+        version, mtype = d.pop("v", None), d.pop("type", None)
+        if type(version) is not int or version != 1:
+            raise DecodeError(f"schema version {messages_mod._show(version)} not supported "
+                              "(want 1)")
+        if not isinstance(mtype, str) or mtype not in MESSAGE_TYPES:
+            raise DecodeError(f"unknown message type {messages_mod._show(mtype)}")
+        limit = messages_mod._size_limit(mtype)
+        if len(data) > limit:
+            raise DecodeError(f"{mtype}: message of {len(data)} bytes exceeds the limit of "
+                              f"{limit}")
+        cls = MESSAGE_TYPES[mtype]
+        names = [f.name for f in dataclasses.fields(cls)]
+        missing = [n for n in names if n not in d]
+        if missing:
+            raise DecodeError(f"{mtype}: missing fields {missing}")
+        extra = [k for k in d if k not in names]
+        if extra:
+            raise DecodeError(f"{mtype}: unknown fields {[str(k)[:32] for k in extra]}")
+        for f in dataclasses.fields(cls):
+            d[f.name] = f.metadata["spec"].check(f"{mtype}.{f.name}", d[f.name])
+        return {n: d[n] for n in names}, cls
+    except DecodeError as err:
+        return str(err)
+
+
+def same_as_reference(data: bytes) -> None:
+    want = reference_decode(data)
+    try:
+        got = decode(data)
+    except DecodeError as err:
+        assert str(err) == want
+        return
+    fields, cls = want
+    assert type(got) is cls and vars(got) == fields
+    assert list(vars(got)) == list(fields)  # field order, so encode(got) is canonical
+
+
+@FAST
+@given(m=ANY_MESSAGE, edits=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255),
+                                               st.sampled_from(["set", "insert", "delete"])),
+                                     min_size=0, max_size=4))
+def test_decode_agrees_with_the_reference_on_damaged_bytes(m, edits):
+    raw = bytearray(encode(m))
+    for pos, byte, op in edits:
+        i = pos % len(raw)
+        if op == "set":
+            raw[i] = byte
+        elif op == "insert":
+            raw.insert(i, byte)
+        elif len(raw) > 1:
+            del raw[i]
+    same_as_reference(bytes(raw))
+
+
+@FAST
+@given(m=ANY_MESSAGE, data=st.data(), junk=JUNK)
+def test_decode_agrees_with_the_reference_on_junk_in_a_field(m, data, junk):
+    name = data.draw(st.sampled_from([f.name for f in dataclasses.fields(m)]))
+    same_as_reference(pack(wire(m) | {name: junk}))
+    same_as_reference(pack(junk))
+
+
+@pytest.mark.parametrize("raw", [
+    b"", b"\xc1", b"\x80", b"\x81\xa1v\x01", pack({"v": 1, "type": "clock"}),
+    # repeated keys, top level (fixmap, map16) and with trailing bytes
+    b"\x83\xa1v\x01\xa1v\x01\xa4type\xa5clock",
+    b"\xde\x00\x03\xa1v\x01\xa1v\x01\xa4type\xa5clock",
+    b"\x83\xa1v\x01\xa1v\x01\xa4type\xa5clock\x00",
+], ids=repr)
+def test_decode_agrees_with_the_reference_on_edge_cases(raw):
+    same_as_reference(raw)
