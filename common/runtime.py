@@ -167,6 +167,7 @@ class Outbox:
         self.sent = 0
         self.clocks = 0
         self.promised_us = -NEVER
+        self._keys: dict[str, str] = {}  # per message type: its key on this stream
 
     def next_seq(self) -> int:
         s = self._seq
@@ -174,7 +175,10 @@ class Outbox:
         return s
 
     def send(self, msg: Message) -> None:
-        key = keys.stream(self.run_id, self.direction, keys.TX, msg.TYPE)
+        key = self._keys.get(msg.TYPE)
+        if key is None:
+            key = self._keys[msg.TYPE] = keys.stream(self.run_id, self.direction, keys.TX,
+                                                     msg.TYPE)
         data = encode(msg)
         self.log.write(msg.t_send_us, "tx", key, data)
         self.transport.publish(key, data)
@@ -247,11 +251,16 @@ class Inbox:
 
     def take(self, t_us: int | None) -> list[Delivered]:
         """Deliveries due before ``t_us`` (all if None), sorted; the caller holds ``wake``."""
+        pending = self.pending
+        if not pending:
+            return []
         if t_us is None:
-            due, self.pending = self.pending, []
+            due, self.pending = pending, []
         else:
-            due = [d for d in self.pending if d.t_deliver_us < t_us]
-            self.pending = [d for d in self.pending if d.t_deliver_us >= t_us]
+            due, later = [], []
+            for d in pending:
+                (due if d.t_deliver_us < t_us else later).append(d)
+            self.pending = later
         due.sort()
         return due
 
@@ -314,6 +323,7 @@ class Node(ABC):
         self.peer_watch: PeerWatch | None = None
         self._event_seq = 0
         self._telemetry_seq = 0
+        self._telemetry_keys: dict[str, str] = {}
         self._loop_start_ns: int | None = None
         self.wait_s = 0.0  # virtual clock: wall time spent waiting for the inputs
         self.waits = 0
@@ -377,13 +387,36 @@ class Node(ABC):
         self.log.write(t, "evt", kind, data)
         self.transport.publish(keys.event(self.run_id, self.name), data)
 
-    def telemetry(self, t_us: int, channel: str, values: dict[str, float]) -> None:
+    def _telemetry_key(self, channel: str) -> str:
+        key = self._telemetry_keys.get(channel)
+        if key is None:
+            key = self._telemetry_keys[channel] = keys.telemetry(self.run_id, self.name,
+                                                                 channel)
+        return key
+
+    def wants_telemetry(self, channel: str) -> bool:
+        """Whether a telemetry sample on ``channel`` may reach anyone now (always over
+        Zenoh; in one process only when a subscriber such as the Rerun bridge is there),
+        so that a caller can skip gathering its values."""
+        return self.transport.has_subscribers(self._telemetry_key(channel))
+
+    def telemetry(self, t_us: int, channel: str,
+                  values: dict[str, float] | Callable[[], dict[str, float]]) -> None:
         """Publish named scalars on the telemetry side channel (not logged, never waited
-        for; ``tools/viz.py`` lists the channels it draws)."""
-        msg = Telemetry(sender=self.name, seq=self._telemetry_seq, t_send_us=t_us,
-                        channel=channel, values={k: float(v) for k, v in values.items()})
+        for; ``tools/viz.py`` lists the channels it draws).
+
+        ``values`` may be a function returning them: it is called only when someone
+        listens (:meth:`wants_telemetry`). The sequence number counts every call."""
+        seq = self._telemetry_seq
         self._telemetry_seq += 1
-        self.transport.publish(keys.telemetry(self.run_id, self.name, channel), encode(msg))
+        key = self._telemetry_key(channel)
+        if not self.transport.has_subscribers(key):
+            return
+        if callable(values):
+            values = values()
+        msg = Telemetry(sender=self.name, seq=seq, t_send_us=t_us,
+                        channel=channel, values={k: float(v) for k, v in values.items()})
+        self.transport.publish(key, encode(msg))
 
     def _peer_change(self, node: str, alive: bool) -> None:
         if node in self.peers:

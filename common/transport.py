@@ -40,6 +40,11 @@ class Transport(ABC):
     def publish(self, key: str, payload: bytes) -> None:
         """Send ``payload`` on ``key`` (reliable, in order per key expression subscriber)."""
 
+    def has_subscribers(self, key: str) -> bool:
+        """Whether a sample published on ``key`` now may reach a subscriber (a hint to skip
+        building side-channel samples nobody reads; True when the transport cannot tell)."""
+        return True
+
     @abstractmethod
     def subscribe(self, key_expr: str, callback: Callback) -> Handle:
         """Call ``callback(key, payload)`` for every sample matching ``key_expr``.
@@ -78,6 +83,18 @@ class InMemoryBus:
         self._watchers: list[tuple[str, AliveCallback, object]] = []
         self._servers: dict[str, Callable[[], bytes]] = {}
         self._sub_locks: dict[int, threading.Lock] = {}
+        self._routes: dict[str, tuple[tuple[Callback, object], ...]] = {}
+        """Per published key: (callback, tag) of the matching subscriptions; emptied
+        whenever a subscription comes or goes."""
+
+    def _targets(self, key: str) -> tuple[tuple[Callback, object], ...]:
+        targets = self._routes.get(key)
+        if targets is None:
+            with self._lock:
+                targets = tuple((cb, tag) for expr, cb, tag in self._subs
+                                if matches(expr, key))
+                self._routes[key] = targets
+        return targets
 
     def transport(self) -> InMemoryTransport:
         return InMemoryTransport(self)
@@ -90,14 +107,20 @@ class InMemoryTransport(Transport):
         self.bus = bus
 
     def publish(self, key: str, payload: bytes) -> None:
-        with self.bus._lock:
-            targets = [(cb, tag) for expr, cb, tag in self.bus._subs if matches(expr, key)]
+        bus = self.bus
+        targets = bus._targets(key)
+        if targets and type(payload) is not bytes:
+            payload = bytes(payload)
+        locks = bus._sub_locks
         for cb, tag in targets:
-            lock = self.bus._sub_locks.get(id(tag))
+            lock = locks.get(id(tag))
             if lock is None:  # unsubscribed meanwhile
                 continue
             with lock:  # one callback at a time per subscription
-                cb(key, bytes(payload))
+                cb(key, payload)
+
+    def has_subscribers(self, key: str) -> bool:
+        return bool(self.bus._targets(key))
 
     def subscribe(self, key_expr: str, callback: Callback) -> Handle:
         tag = object()
@@ -105,11 +128,13 @@ class InMemoryTransport(Transport):
         with self.bus._lock:
             self.bus._subs.append(entry)
             self.bus._sub_locks[id(tag)] = threading.RLock()
+            self.bus._routes.clear()
 
         def undeclare():
             with self.bus._lock:
                 self.bus._subs.remove(entry)
                 del self.bus._sub_locks[id(tag)]
+                self.bus._routes.clear()
 
         return Handle(undeclare)
 

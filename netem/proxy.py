@@ -78,6 +78,14 @@ class ProxyNode:
         self._heap_n = 0
         self._scheduler: threading.Thread | None = None
         self.lateness_us: list[int] = []  # wall mode: actual − intended publish time
+        self._rx_keys: dict[tuple[str, str], str] = {}  # (direction, type) → rx key
+
+    def _rx_key(self, direction: str, mtype: str) -> str:
+        key = self._rx_keys.get((direction, mtype))
+        if key is None:
+            key = self._rx_keys[direction, mtype] = keys.stream(self.run_id, direction,
+                                                                keys.RX, mtype)
+        return key
 
     def now_us(self) -> int:
         """The proxy's clock: Unix time from the run's wall origin, µs (virtual runs only
@@ -145,8 +153,7 @@ class ProxyNode:
                             next_send_us=msg.next_send_us, horizon_us=min(horizon, NEVER),
                             final=msg.final)
                 d.seq += 1
-                self._publish(keys.stream(self.run_id, direction, keys.RX, "clock"),
-                              encode(out), None)
+                self._publish(self._rx_key(direction, "clock"), encode(out), None)
                 if msg.final:
                     d.final = True
                     if all(x.final for x in self.dirs.values()):
@@ -155,7 +162,7 @@ class ProxyNode:
             # Virtual: the sender's time stamp is the timeline; wall: the proxy's arrival.
             t_base = msg.t_send_us if self.clock == "virtual" else t_recv
             delays = d.model.transmit(t_base / 1e6, len(payload))
-            rx_key = keys.stream(self.run_id, direction, keys.RX, msg.TYPE)
+            rx_key = self._rx_key(direction, msg.TYPE)
             for copy, delay_s in enumerate(delays):
                 delay_us = max(int(round(delay_s * 1e6)), d.min_delay_us)
                 try:  # a valid message may still not fit a frame (time near the limit, size)

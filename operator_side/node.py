@@ -118,7 +118,7 @@ class OperatorNode(Node):
             Pose2(st.est_x_m, st.est_y_m, st.est_yaw_rad), st.est_speed_mps, tau,
             self.human, self._hint)
         self._hint = dec.c.index
-        self.telemetry(t_us, "operator", {
+        self.telemetry(t_us, "operator", lambda: {  # built only if someone listens
             "d_x_m": dec.d.x_m, "d_y_m": dec.d.y_m, "tau_s": tau, "l_ind_m": dec.lookahead_m,
             "ref_x_m": dec.pose.x_m, "ref_y_m": dec.pose.y_m,
             "cprime_x_m": dec.c_prime.x_m, "cprime_y_m": dec.c_prime.y_m})

@@ -187,3 +187,88 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
     assert stopped.size and np.max(stopped) < 0.2  # standing still while unattended
     assert np.max(d["speed_mps"][d["t_s"] > t_resume + 3.0]) > 3.0  # and driving again
     assert np.max(np.abs(d["dy_m"])) < 2.0  # holding the lane meanwhile
+
+
+# --- run logs and telemetry (no wall-clock assertions) -------------------------------------
+def test_run_log_loses_nothing_on_close_flush_or_garbage_collection(tmp_path):
+    from common.runtime import RunLog
+
+    recs = [(i, "tx", f"k/{i}", bytes([i]) * i) for i in range(50)]
+    log = RunLog(tmp_path / "a.log", flush_interval_s=3600.0)
+    for r in recs[:20]:
+        log.write(*r)
+    log.flush()
+    assert read_log(tmp_path / "a.log") == recs[:20]  # on disk before the close
+    for r in recs[20:]:
+        log.write(*r)
+    log.close()
+    log.close()  # idempotent
+    log.write(*recs[0])  # after the close: ignored
+    assert read_log(tmp_path / "a.log") == recs
+
+    log = RunLog(tmp_path / "b.log", flush_interval_s=3600.0)
+    for r in recs:
+        log.write(*r)
+    del log  # never closed: written when collected
+    assert read_log(tmp_path / "b.log") == recs
+
+    log = RunLog(tmp_path / "c.log", flush_interval_s=0.0)  # every record at once
+    for i, r in enumerate(recs):
+        log.write(*r)
+        assert len(read_log(tmp_path / "c.log")) == i + 1
+    log.close()
+    RunLog(None).write(*recs[0])  # no file: nothing to do
+
+
+def test_killed_process_keeps_every_record_written_before_its_last_flush(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import os, signal\nfrom common.runtime import RunLog\n"
+            f"log = RunLog({str(tmp_path / 'k.log')!r}, flush_interval_s=3600.0)\n"
+            "for i in range(30): log.write(i, 'rx', 'k', b'x' * i)\n"
+            "log.flush()\n"
+            "for i in range(30, 40): log.write(i, 'rx', 'k', b'x' * i)\n"
+            "os.kill(os.getpid(), signal.SIGKILL)\n")
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-c", code], cwd=root, check=False,
+                   env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"})
+    assert [r[0] for r in read_log(tmp_path / "k.log")] == list(range(30))
+
+
+def test_telemetry_is_built_only_for_a_listener_and_counts_every_sample():
+    from common import keys
+    from common.messages import decode
+    from common.runtime import Node
+    from common.transport import InMemoryBus
+
+    class Quiet(Node):
+        name = "vehicle"
+
+        def next_tick_us(self):
+            return None
+
+        def tick(self, t_us, delivered):
+            pass
+
+    bus = InMemoryBus()
+    node = Quiet(bus.transport(), "r1", "virtual", None)
+    calls = []
+
+    def values():
+        calls.append(1)
+        return {"a": 1.0}
+
+    assert not node.wants_telemetry("ch")
+    node.telemetry(0, "ch", values)
+    node.telemetry(1, "ch", {"a": 2.0})
+    assert calls == []
+    got = []
+    bus.transport().subscribe(keys.telemetry("r1"), lambda k, p: got.append((k, decode(p))))
+    assert node.wants_telemetry("ch")
+    node.telemetry(2, "ch", values)
+    node.telemetry(3, "ch", {"a": 3})
+    assert calls == [1]
+    assert [(k, m.seq, m.t_send_us, m.values) for k, m in got] == [
+        ("srpt/r1/telemetry/vehicle/ch", 2, 2, {"a": 1.0}),
+        ("srpt/r1/telemetry/vehicle/ch", 3, 3, {"a": 3.0})]

@@ -170,6 +170,36 @@ def test_inmemory_unsubscribe_stops_delivery():
     assert got == [b"1"]
 
 
+def test_inmemory_has_subscribers_follows_subscriptions():
+    bus = InMemoryBus()
+    t = bus.transport()
+    got = []
+    assert not t.has_subscribers("a/b")
+    t.publish("a/b", b"0")  # the empty route is remembered ...
+    h = t.subscribe("a/*", lambda k, p: got.append((k, p)))
+    assert t.has_subscribers("a/b") and not t.has_subscribers("b/a")
+    t.publish("a/b", b"1")  # ... and forgotten when a subscription comes
+    h2 = bus.transport().subscribe("a/**", lambda k, p: got.append((k, p)))
+    t.publish("a/b", b"2")
+    h.close()
+    assert t.has_subscribers("a/b")
+    h2.close()
+    assert not t.has_subscribers("a/b")
+    t.publish("a/b", b"3")
+    assert got == [("a/b", b"1"), ("a/b", b"2"), ("a/b", b"2")]
+
+
+def test_inmemory_publish_hands_over_bytes_of_a_bytearray():
+    bus = InMemoryBus()
+    t = bus.transport()
+    got = []
+    t.subscribe("k", lambda k, p: got.append(p))
+    buf = bytearray(b"abc")
+    t.publish("k", buf)
+    buf[0] = ord("x")
+    assert got == [b"abc"] and type(got[0]) is bytes
+
+
 def test_inmemory_liveliness_history_and_changes():
     bus = InMemoryBus()
     a, b, w = bus.transport(), bus.transport(), bus.transport()

@@ -349,11 +349,16 @@ class VehicleNode(Node):
         self._u_nmpc = (res.steer_rate_radps, res.accel_mps2)
         if t_us >= self._nmpc_telemetry_next:  # decimated to the telemetry rate
             self._nmpc_telemetry_next += self._telemetry_period_us
-            values = {f"px{k}": float(v) for k, v in enumerate(res.predicted[0])}
-            values.update({f"py{k}": float(v) for k, v in enumerate(res.predicted[1])})
-            values.update(solve_ms=1e3 * res.solve_time_s,
-                          status=float(("ok", "fallback", "stop").index(res.status)),
-                          ref_x_m=float(ref[0]), ref_y_m=float(ref[1]), ref_yaw_rad=float(ref[2]))
+
+            def values():  # built only if someone listens
+                v = {f"px{k}": float(v) for k, v in enumerate(res.predicted[0])}
+                v.update({f"py{k}": float(v) for k, v in enumerate(res.predicted[1])})
+                v.update(solve_ms=1e3 * res.solve_time_s,
+                         status=float(("ok", "fallback", "stop").index(res.status)),
+                         ref_x_m=float(ref[0]), ref_y_m=float(ref[1]),
+                         ref_yaw_rad=float(ref[2]))
+                return v
+
             self.telemetry(t_us, "nmpc", values)
         if res.status == "ok":
             if self._nmpc_stop:
@@ -387,12 +392,18 @@ class VehicleNode(Node):
         self.down.send(msg)
 
     def _telemetry(self, t_us: int, row: tuple) -> None:
-        values = {name: float(v) for name, v in zip(TRAJ_COLUMNS[1:], row[1:], strict=True)}
-        self.telemetry(t_us, "vehicle", values)
+        # the values are gathered only if someone listens
+        self.telemetry(t_us, "vehicle", lambda: {
+            name: float(v) for name, v in zip(TRAJ_COLUMNS[1:], row[1:], strict=True)})
         if self.ekf is not None:
-            sd = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
-            self.telemetry(t_us, "ekf", {"sigma_x_m": sd[EX.X], "sigma_y_m": sd[EX.Y],
-                                         "sigma_yaw_rad": sd[EX.YAW]})
+            ekf = self.ekf
+
+            def sigmas():
+                sd = np.sqrt(np.maximum(np.diag(ekf.P), 0.0))
+                return {"sigma_x_m": sd[EX.X], "sigma_y_m": sd[EX.Y],
+                        "sigma_yaw_rad": sd[EX.YAW]}
+
+            self.telemetry(t_us, "ekf", sigmas)
 
     # -- the end ---------------------------------------------------------------------------
     def trajectory(self) -> dict[str, np.ndarray]:
