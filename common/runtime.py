@@ -465,7 +465,10 @@ class Node(ABC):
 
     def ready(self, t_us: int) -> bool:
         """Virtual clock: every delivery due before ``t_us`` is known (caller holds wake)."""
-        return all(self._inbox_ready(ib, t_us) for ib in self.inboxes.values())
+        for ib in self.inboxes.values():
+            if not (ib.final or ib.horizon_us >= t_us or self._inbox_ready(ib, t_us)):
+                return False
+        return True
 
     def peers_present(self) -> bool:
         pw = self.peer_watch

@@ -88,16 +88,17 @@ def make_proxy(cfg: RunConfig, transport, run_dir: Path | None):
                      wall_origin_unix_us=cfg.wall_origin_unix_us)
 
 
-def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, plant=None, nmpc=None):
+def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, plant=None, nmpc=None,
+                 track: Track | None = None):
     from vehicle_side.node import VehicleNode
 
-    return VehicleNode(cfg, transport, run_dir, load_track(cfg), plant, nmpc)
+    return VehicleNode(cfg, transport, run_dir, track or load_track(cfg), plant, nmpc)
 
 
-def make_operator(cfg: RunConfig, transport, run_dir: Path | None):
+def make_operator(cfg: RunConfig, transport, run_dir: Path | None, track: Track | None = None):
     from operator_side.node import OperatorNode
 
-    return OperatorNode(cfg, transport, run_dir, load_track(cfg))
+    return OperatorNode(cfg, transport, run_dir, track or load_track(cfg))
 
 
 def write_json(path: Path, data: dict) -> None:
@@ -113,13 +114,14 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
 
     bus = InMemoryBus()
     bridge = None
+    track = load_track(cfg)  # immutable: one for all in this process
     if viz is not None:  # subscribed before any node publishes; logs from its own thread
         from tools.viz import start_bridge
 
-        bridge = start_bridge(viz, cfg.run_id, load_track(cfg), bus.transport())
+        bridge = start_bridge(viz, cfg.run_id, track, bus.transport())
     proxy = make_proxy(cfg, bus.transport(), run_dir)
-    vehicle = make_vehicle(cfg, bus.transport(), run_dir, plant, nmpc)
-    operator = make_operator(cfg, bus.transport(), run_dir)
+    vehicle = make_vehicle(cfg, bus.transport(), run_dir, plant, nmpc, track)
+    operator = make_operator(cfg, bus.transport(), run_dir, track)
     proxy.start()
     try:
         if cfg.clock == "virtual":

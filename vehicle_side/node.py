@@ -88,8 +88,26 @@ _YSTEER_RATE, _YAY = int(Y.STEER_RATE), int(Y.AY)
 
 
 def _cell(v):
-    """A trajectory value as the CSV writes it: a float as a Python float, else as is."""
-    return float(v) if isinstance(v, float) else v
+    """A trajectory value whose ``repr`` is what the CSV holds: a float as a Python float
+    (so numpy's become plain), an int as is, anything else as the csv module wrote it."""
+    if isinstance(v, float):
+        return float(v)
+    return v if type(v) is int else _Other(v)
+
+
+class _Other:
+    """A trajectory value of another type: numeric as itself, written as ``str(v)``."""
+
+    __slots__ = ("v",)
+
+    def __init__(self, v):
+        self.v = v
+
+    def __repr__(self) -> str:
+        return str(self.v)
+
+    def __float__(self) -> float:
+        return float(self.v)
 
 
 class VehicleNode(Node):
@@ -129,7 +147,8 @@ class VehicleNode(Node):
         self.nmpc_fallbacks = 0
         self.nmpc_stops = 0
         self.bad_refs = 0
-        self._est_history: deque[tuple[int, Pose2]] = deque(maxlen=200)  # 2 s at 100 Hz
+        self._est_history: deque[tuple[int, float, float, float]] = deque(maxlen=200)
+        """(t_us, x, y, ψ) of the estimate at each tick, the last 2 s at 100 Hz."""
         self.use_ekf = cfg.mode == "srpt-ekf"
         self.ekf = None
         self.ekf_resets = 0
@@ -198,7 +217,10 @@ class VehicleNode(Node):
         if t_us >= self._next_pub_us():
             self._publish_state(t_us, est)
             self._pub_k += 1
-        self._est_history.append((t_us, Pose2(float(est[0]), float(est[1]), float(est[2]))))
+        ex, ey, eyaw = float(est[0]), float(est[1]), float(est[2])
+        if not (math.isfinite(ex) and math.isfinite(ey) and math.isfinite(eyaw)):
+            Pose2(ex, ey, eyaw)  # raises the ValueError naming the field, as it always did
+        self._est_history.append((t_us, ex, ey, eyaw))  # a Pose2 only when one is looked up
         if self.srpt and t_us % self.nmpc_period_us == 0:
             self._run_nmpc(t_us, est)
         steer_cmd, accel, u = self._control()
@@ -207,7 +229,7 @@ class VehicleNode(Node):
         self.x, y = self.plant.step(x_prev, u, env)
         t3 = time.perf_counter()
         self._y_last = y
-        if not np.all(np.isfinite(self.x)):
+        if not np.isfinite(self.x).all():
             raise FloatingPointError(f"vehicle: plant state not finite at t = {t_us} µs")
         cost = self.compute_s
         cost["track"] += t1 - t0
@@ -215,7 +237,7 @@ class VehicleNode(Node):
         if self.use_ekf:
             self._sense_and_estimate(t_us, y, accel)
             cost["ekf"] += time.perf_counter() - t3
-        # the row as Python floats (and the int safe_stop): the same values, and str() of
+        # the row as Python floats (and the int safe_stop): the same values, and repr() of
         # each is what the csv module wrote of repr(float(v)) (or of the value itself)
         xp, yl = x_prev.tolist(), y.tolist()
         beta = math.atan2(xp[_SV], max(abs(xp[_SU]), 0.01))
@@ -225,7 +247,7 @@ class VehicleNode(Node):
                float(y_prev[Y.FY_FRONT]), float(y_prev[Y.FY_REAR]), *(float(v) for v in est))
         self._rows.append(row)
         if self._traj_file is not None:
-            self._traj_lines.append(",".join(map(str, row)))
+            self._traj_lines.append(",".join(map(repr, row)))
             if len(self._traj_lines) == 100:  # as before: on disk every 100 rows (1 s)
                 self._write_traj()
         if t_us >= self._telemetry_next:
@@ -329,7 +351,8 @@ class VehicleNode(Node):
             return x + d * math.cos(yaw), y + d * math.sin(yaw), yaw, self.v_ref
         if cmd.frame == "global":
             return cmd.x_m, cmd.y_m, cmd.yaw_rad, min(cmd.speed_mps, self.v_ref)
-        basis = next((p for t, p in reversed(self._est_history) if t == cmd.basis_t_us), None)
+        basis = next((Pose2(x, y, yaw) for t, x, y, yaw in reversed(self._est_history)
+                      if t == cmd.basis_t_us), None)
         if basis is None:  # older than the history: cannot be placed
             return None
         ref = vehicle_reference_from_relative(Pose2(cmd.x_m, cmd.y_m, cmd.yaw_rad), basis)
