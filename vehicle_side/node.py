@@ -82,6 +82,34 @@ def warm_up(cfg: RunConfig) -> None:
         step_10ms(EkfState.initial(x0, ep), ekf_input(0.0, 0.0), np.array([0, 0, 1.0, 0]), ep)
 
 
+_SX, _SY, _SYAW, _SU, _SV, _SR, _SSTEER = (int(i) for i in (S.X, S.Y, S.YAW, S.U, S.V, S.R,
+                                                          S.STEER))
+_YSTEER_RATE, _YAY = int(Y.STEER_RATE), int(Y.AY)
+
+
+def _cell(v):
+    """A trajectory value whose ``repr`` is what the CSV holds: a float as a Python float
+    (so numpy's become plain), an int as is, anything else as the csv module wrote it."""
+    if isinstance(v, float):
+        return float(v)
+    return v if type(v) is int else _Other(v)
+
+
+class _Other:
+    """A trajectory value of another type: numeric as itself, written as ``str(v)``."""
+
+    __slots__ = ("v",)
+
+    def __init__(self, v):
+        self.v = v
+
+    def __repr__(self) -> str:
+        return str(self.v)
+
+    def __float__(self) -> float:
+        return float(self.v)
+
+
 class VehicleNode(Node):
     """The car: plant, low-level control, watchdog and the downlink."""
 
@@ -119,7 +147,8 @@ class VehicleNode(Node):
         self.nmpc_fallbacks = 0
         self.nmpc_stops = 0
         self.bad_refs = 0
-        self._est_history: deque[tuple[int, Pose2]] = deque(maxlen=200)  # 2 s at 100 Hz
+        self._est_history: deque[tuple[int, float, float, float]] = deque(maxlen=200)
+        """(t_us, x, y, ψ) of the estimate at each tick, the last 2 s at 100 Hz."""
         self.use_ekf = cfg.mode == "srpt-ekf"
         self.ekf = None
         self.ekf_resets = 0
@@ -159,10 +188,10 @@ class VehicleNode(Node):
         self._rows: list[tuple] = []
         self._y_last = np.zeros(N_OUTPUTS)
         self._traj_file = None
+        self._traj_lines: list[str] = []
         if out_dir:
             self._traj_file = open(out_dir / "vehicle_traj.csv", "w", newline="")  # noqa: SIM115
-            self._traj = csv.writer(self._traj_file)
-            self._traj.writerow(TRAJ_COLUMNS)
+            csv.writer(self._traj_file).writerow(TRAJ_COLUMNS)
 
     # -- schedule --------------------------------------------------------------------------
     def next_tick_us(self) -> int | None:
@@ -188,7 +217,10 @@ class VehicleNode(Node):
         if t_us >= self._next_pub_us():
             self._publish_state(t_us, est)
             self._pub_k += 1
-        self._est_history.append((t_us, Pose2(float(est[0]), float(est[1]), float(est[2]))))
+        ex, ey, eyaw = float(est[0]), float(est[1]), float(est[2])
+        if not (math.isfinite(ex) and math.isfinite(ey) and math.isfinite(eyaw)):
+            Pose2(ex, ey, eyaw)  # raises the ValueError naming the field, as it always did
+        self._est_history.append((t_us, ex, ey, eyaw))  # a Pose2 only when one is looked up
         if self.srpt and t_us % self.nmpc_period_us == 0:
             self._run_nmpc(t_us, est)
         steer_cmd, accel, u = self._control()
@@ -197,7 +229,7 @@ class VehicleNode(Node):
         self.x, y = self.plant.step(x_prev, u, env)
         t3 = time.perf_counter()
         self._y_last = y
-        if not np.all(np.isfinite(self.x)):
+        if not np.isfinite(self.x).all():
             raise FloatingPointError(f"vehicle: plant state not finite at t = {t_us} µs")
         cost = self.compute_s
         cost["track"] += t1 - t0
@@ -205,16 +237,19 @@ class VehicleNode(Node):
         if self.use_ekf:
             self._sense_and_estimate(t_us, y, accel)
             cost["ekf"] += time.perf_counter() - t3
-        beta = math.atan2(x_prev[S.V], max(abs(x_prev[S.U]), 0.01))
-        row = (t_us / 1e6, x_prev[S.X], x_prev[S.Y], x_prev[S.YAW], x_prev[S.U], x_prev[S.V],
-               x_prev[S.R], x_prev[S.STEER], y[Y.STEER_RATE], y[Y.AY], accel, steer_cmd,
-               proj.s_m, proj.dy_m, int(self.safe_stop), beta, y_prev[Y.FY_FRONT],
-               y_prev[Y.FY_REAR], *(float(v) for v in est))
+        # the row as Python floats (and the int safe_stop): the same values, and repr() of
+        # each is what the csv module wrote of repr(float(v)) (or of the value itself)
+        xp, yl = x_prev.tolist(), y.tolist()
+        beta = math.atan2(xp[_SV], max(abs(xp[_SU]), 0.01))
+        row = (t_us / 1e6, xp[_SX], xp[_SY], xp[_SYAW], xp[_SU], xp[_SV], xp[_SR],
+               xp[_SSTEER], yl[_YSTEER_RATE], yl[_YAY], _cell(accel), _cell(steer_cmd),
+               _cell(proj.s_m), _cell(proj.dy_m), int(self.safe_stop), beta,
+               float(y_prev[Y.FY_FRONT]), float(y_prev[Y.FY_REAR]), *(float(v) for v in est))
         self._rows.append(row)
         if self._traj_file is not None:
-            self._traj.writerow([repr(float(v)) if isinstance(v, float) else v for v in row])
-            if len(self._rows) % 100 == 0:
-                self._traj_file.flush()
+            self._traj_lines.append(",".join(map(repr, row)))
+            if len(self._traj_lines) == 100:  # as before: on disk every 100 rows (1 s)
+                self._write_traj()
         if t_us >= self._telemetry_next:
             self._telemetry(t_us, row)
             self._telemetry_next += self._telemetry_period_us
@@ -316,7 +351,8 @@ class VehicleNode(Node):
             return x + d * math.cos(yaw), y + d * math.sin(yaw), yaw, self.v_ref
         if cmd.frame == "global":
             return cmd.x_m, cmd.y_m, cmd.yaw_rad, min(cmd.speed_mps, self.v_ref)
-        basis = next((p for t, p in reversed(self._est_history) if t == cmd.basis_t_us), None)
+        basis = next((Pose2(x, y, yaw) for t, x, y, yaw in reversed(self._est_history)
+                      if t == cmd.basis_t_us), None)
         if basis is None:  # older than the history: cannot be placed
             return None
         ref = vehicle_reference_from_relative(Pose2(cmd.x_m, cmd.y_m, cmd.yaw_rad), basis)
@@ -336,11 +372,16 @@ class VehicleNode(Node):
         self._u_nmpc = (res.steer_rate_radps, res.accel_mps2)
         if t_us >= self._nmpc_telemetry_next:  # decimated to the telemetry rate
             self._nmpc_telemetry_next += self._telemetry_period_us
-            values = {f"px{k}": float(v) for k, v in enumerate(res.predicted[0])}
-            values.update({f"py{k}": float(v) for k, v in enumerate(res.predicted[1])})
-            values.update(solve_ms=1e3 * res.solve_time_s,
-                          status=float(("ok", "fallback", "stop").index(res.status)),
-                          ref_x_m=float(ref[0]), ref_y_m=float(ref[1]), ref_yaw_rad=float(ref[2]))
+
+            def values():  # built only if someone listens
+                v = {f"px{k}": float(v) for k, v in enumerate(res.predicted[0])}
+                v.update({f"py{k}": float(v) for k, v in enumerate(res.predicted[1])})
+                v.update(solve_ms=1e3 * res.solve_time_s,
+                         status=float(("ok", "fallback", "stop").index(res.status)),
+                         ref_x_m=float(ref[0]), ref_y_m=float(ref[1]),
+                         ref_yaw_rad=float(ref[2]))
+                return v
+
             self.telemetry(t_us, "nmpc", values)
         if res.status == "ok":
             if self._nmpc_stop:
@@ -374,12 +415,18 @@ class VehicleNode(Node):
         self.down.send(msg)
 
     def _telemetry(self, t_us: int, row: tuple) -> None:
-        values = {name: float(v) for name, v in zip(TRAJ_COLUMNS[1:], row[1:], strict=True)}
-        self.telemetry(t_us, "vehicle", values)
+        # the values are gathered only if someone listens
+        self.telemetry(t_us, "vehicle", lambda: {
+            name: float(v) for name, v in zip(TRAJ_COLUMNS[1:], row[1:], strict=True)})
         if self.ekf is not None:
-            sd = np.sqrt(np.maximum(np.diag(self.ekf.P), 0.0))
-            self.telemetry(t_us, "ekf", {"sigma_x_m": sd[EX.X], "sigma_y_m": sd[EX.Y],
-                                         "sigma_yaw_rad": sd[EX.YAW]})
+            ekf = self.ekf
+
+            def sigmas():
+                sd = np.sqrt(np.maximum(np.diag(ekf.P), 0.0))
+                return {"sigma_x_m": sd[EX.X], "sigma_y_m": sd[EX.Y],
+                        "sigma_yaw_rad": sd[EX.YAW]}
+
+            self.telemetry(t_us, "ekf", sigmas)
 
     # -- the end ---------------------------------------------------------------------------
     def trajectory(self) -> dict[str, np.ndarray]:
@@ -461,11 +508,27 @@ class VehicleNode(Node):
             "unplaceable_references": self.bad_refs,
         }
 
-    def finish(self) -> None:
-        super().finish()
+    def _write_traj(self) -> None:
+        """Write the pending trajectory rows (csv dialect excel: ``\\r\\n`` line ends)."""
+        if self._traj_lines:
+            self._traj_file.write("\r\n".join(self._traj_lines) + "\r\n")
+            self._traj_lines.clear()
+        self._traj_file.flush()
+
+    def _close_traj(self) -> None:
         if self._traj_file is not None:
+            self._write_traj()
             self._traj_file.close()
             self._traj_file = None
+
+    def close(self) -> None:
+        """Also after an exception: the trajectory rows so far reach the file."""
+        self._close_traj()
+        super().close()
+
+    def finish(self) -> None:
+        super().finish()
+        self._close_traj()
         if self.out_dir:
             (self.out_dir / "vehicle_result.json").write_text(
                 json.dumps(self.result(), indent=2) + "\n")
