@@ -166,3 +166,21 @@ def test_params_validation():
         VehicleParams(brake_bias_front=1.5)
     with pytest.raises(ValueError, match="finite"):
         VehicleParams(cg_height_m=float("nan"))
+
+
+def test_step_equals_its_sx_expansion_exactly(params):
+    # The step is an MX graph calling the SX ode (compact C); expanded to one SX graph it
+    # must give the very same numbers: the same operations in the same order.
+    _, step = plant_functions(params, n_substeps=3)
+    expanded = step.expand()
+    rng = np.random.default_rng(5)
+    x = initial_state(V_REF)
+    x[S.V], x[S.R], x[S.STEER] = 0.2, 0.3, 0.05
+    for _ in range(5):
+        u = target_input(rng.uniform(-0.2, 0.2), rng.uniform(-3, 1))
+        env = uniform_env(rng.uniform(0.3, 1.0), rng.uniform(-10, 10), rng.uniform(-10, 10))
+        a = [np.array(v).ravel() for v in step(x, u, env)]
+        b = [np.array(v).ravel() for v in expanded(x, u, env)]
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        x = a[0]

@@ -327,16 +327,21 @@ def plant_functions(p: VehicleParams, n_substeps: int = 10, dt_s: float = PLANT_
     es = ca.SX.sym("env", N_ENV)
     xdot, y = dynamics(p, xs, us, es)
     ode = ca.Function("plant_ode", [xs, us, es], [xdot, y], ["x", "u", "env"], ["xdot", "y"])
-    xk = xs
+    # The step is an MX graph calling the SX ``ode`` 4·n + 1 times, not its SX expansion:
+    # the same floating-point operations in the same order (bit-identical results), but the
+    # generated C holds ``ode`` once (~40 kB instead of ~580 kB), so it stays in the
+    # instruction cache between calls: 47 -> 33 µs per call inside a lap, measured here.
+    xm, um, em = ca.MX.sym("x", N_STATES), ca.MX.sym("u", N_INPUTS), ca.MX.sym("env", N_ENV)
+    xk = xm
     for _ in range(n_substeps):  # classic 4th-order Runge-Kutta, inputs held
-        k1 = ode(xk, us, es)[0]
-        k2 = ode(xk + 0.5 * dt_s * k1, us, es)[0]
-        k3 = ode(xk + 0.5 * dt_s * k2, us, es)[0]
-        k4 = ode(xk + dt_s * k3, us, es)[0]
+        k1 = ode(xk, um, em)[0]
+        k2 = ode(xk + 0.5 * dt_s * k1, um, em)[0]
+        k3 = ode(xk + 0.5 * dt_s * k2, um, em)[0]
+        k4 = ode(xk + dt_s * k3, um, em)[0]
         xk = xk + dt_s / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    y_end = ode(xk, us, es)[1]
+    y_end = ode(xk, um, em)[1]
     name = f"plant_step{n_substeps}"
-    step = ca.Function(name, [xs, us, es], [xk, y_end], ["x", "u", "env"], ["x_next", "y"])
+    step = ca.Function(name, [xm, um, em], [xk, y_end], ["x", "u", "env"], ["x_next", "y"])
     return ode, step
 
 
