@@ -117,6 +117,10 @@ class FastFunction:
         if len(args) != len(self._in):
             raise ValueError(f"{self.fun.name()} takes {len(self._in)} inputs, got {len(args)}")
         for dst, src in zip(self._in, args, strict=True):
-            dst[:] = np.ravel(src)
+            # as ``dst[:] = np.ravel(src)``, without that wrapper's cost (~0.3 µs a call)
+            if type(src) is np.ndarray:
+                dst[:] = src if src.ndim == 1 else src.ravel()
+            else:
+                dst[:] = np.ravel(src)
         self._eval()
         return self._out

@@ -48,3 +48,19 @@ def test_fast_function_checks_arity():
     fast = cc.FastFunction(_fun())
     with pytest.raises(ValueError, match="takes 1 inputs"):
         fast(np.zeros(3), np.zeros(3))
+
+
+def test_fast_function_accepts_what_np_ravel_accepts():
+    # inputs are copied as np.ravel(src) (C order): arrays of any shape, lists, scalars
+    x, y = ca.SX.sym("x", 4), ca.SX.sym("y", 2)
+    fast = cc.FastFunction(ca.Function("lin", [x, y], [x * 2.0, y + 1.0]))
+    m = np.arange(4.0).reshape(2, 2)
+    out = fast(m, [1, 2])
+    np.testing.assert_array_equal(out[0], 2.0 * np.ravel(m))
+    np.testing.assert_array_equal(out[1], [2.0, 3.0])
+    np.testing.assert_array_equal(fast(np.arange(4), 5.0)[1], [6.0, 6.0])  # broadcast
+    np.testing.assert_array_equal(fast(np.arange(8.0)[::2], np.array(1.0))[0], [0, 4, 8, 12])
+    with pytest.raises(ValueError):
+        fast(np.zeros(3), np.zeros(2))
+    with pytest.raises(ValueError):
+        fast(np.zeros((2, 3)), np.zeros(2))

@@ -234,3 +234,15 @@ def test_sensor_truth():
     np.testing.assert_allclose(t.to_array(), TRUTH, rtol=0, atol=1e-15)
     assert SensorTruth.from_array(t.to_array()) == t
     np.testing.assert_array_equal(deterministic_errors(t, noise_set(1)), t.to_array())
+
+
+@pytest.mark.parametrize("n", range(len(NOISE_SETS)))
+def test_one_sample_path_equals_array_path(n):
+    # measure() of one float64 (4,) sample takes a plain-float path: same bits, same draws
+    cfg = noise_set(n)
+    truth = np.random.default_rng(n).uniform(-3.0, 10.0, size=(50, 4))
+    rng_a, rng_b = np.random.default_rng(9), np.random.default_rng(9)
+    one = np.array([measure(row.copy(), cfg, rng_a) for row in truth])
+    arr = np.array([measure(row[None, :], cfg, rng_b)[0] for row in truth])
+    np.testing.assert_array_equal(one, arr)
+    assert rng_a.standard_normal() == rng_b.standard_normal()

@@ -88,9 +88,12 @@ def _frozen_array(values) -> np.ndarray:
     return a
 
 
+_sum = np.add.reduce  # = ndarray.sum without its Python wrapper (the 100 Hz path is hot)
+
+
 def _finite(a) -> bool:
     """All entries finite (NaN and inf propagate through the sum)."""
-    return math.isfinite(a.sum())
+    return math.isfinite(_sum(a, axis=None))
 
 
 def ekf_input(steer_rate_radps: float, accel_mps2: float) -> np.ndarray:
@@ -383,8 +386,8 @@ def step_10ms(state: EkfState, u: np.ndarray, z: np.ndarray | None, params: EkfP
     x, P, nu, S, nis, x_pred = _compiled(params, n, "step")(
         state.x, state.P, u, params.theta, z, params._arrays[0])
     info = UpdateInfo(nu.copy(), S.reshape(N_MEAS, N_MEAS).copy(), float(nis[0]), True)
-    return _checked(state, x.copy(), P.reshape(N_X, N_X).copy(), z, params, info,
-                    x_pred.copy())
+    # x_pred is only read inside _checked (for a fallback), before the buffer is reused
+    return _checked(state, x.copy(), P.reshape(N_X, N_X).copy(), z, params, info, x_pred)
 
 
 # --- divergence -------------------------------------------------------------------------------
@@ -395,7 +398,7 @@ def diverged(x: np.ndarray, P: np.ndarray, params: EkfParams) -> str:
     ``vx_range_mps``), "steer" (|δ| > ``steer_abs_max_rad``), "covariance" (a variance
     negative or above ``p_diag_max``).
     """
-    if not math.isfinite(x.sum() + P.sum()):  # NaN and inf propagate through sums
+    if not math.isfinite(_sum(x, axis=None) + _sum(P, axis=None)):  # NaN, inf propagate
         return "non-finite"
     if abs(x[_BETA]) > params.beta_max_rad:
         return "beta"
@@ -403,9 +406,12 @@ def diverged(x: np.ndarray, P: np.ndarray, params: EkfParams) -> str:
         return "vx"
     if abs(x[_STEER]) > params.steer_abs_max_rad:
         return "steer"
-    d = P.diagonal()
-    if d.min() < 0.0 or (d > params._arrays[1]).any():
+    d = P.diagonal().tolist()  # all finite here: plain-float comparisons are exact
+    if min(d) < 0.0:
         return "covariance"
+    for v, top in zip(d, params.p_diag_max, strict=True):
+        if v > top:
+            return "covariance"
     return ""
 
 

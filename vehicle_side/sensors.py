@@ -215,11 +215,26 @@ def measure(
     """
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if type(truth) is np.ndarray and truth.shape == (N_MEAS,) and truth.dtype == np.float64:
+        return _measure_one(truth.tolist(), cfg, rng)
     z = deterministic_errors(truth, cfg)
     if cfg.gaussian:
         # the very numbers of rng.normal(0, std, z.shape), at a fifth of its per-call cost
         z += np.asarray(cfg.std) * rng.standard_normal(z.shape)
     return z
+
+
+def _measure_one(truth: list[float], cfg: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
+    """``measure`` of one sample (the vehicle's 100 Hz call) in plain floats: the very
+    operations of the array path in the same order (bit-identical), at a third of its cost."""
+    ay, r, vx, d = truth
+    c, s = math.cos(cfg.imu_tilt_rad), math.sin(cfg.imu_tilt_rad)
+    ay, r, vx, d = ay * c - G_TILT_MPS2 * s, r * c, cfg.speed_gain * vx, d + cfg.steer_bias_rad
+    if cfg.gaussian:  # z + std * standard_normal, as the array path's in-place add
+        n0, n1, n2, n3 = rng.standard_normal(N_MEAS).tolist()
+        s0, s1, s2, s3 = cfg.std
+        ay, r, vx, d = ay + s0 * n0, r + s1 * n1, vx + s2 * n2, d + s3 * n3
+    return np.array([ay, r, vx, d])
 
 
 def R_matrix(cfg: NoiseConfig) -> np.ndarray:  # textbook symbol R
