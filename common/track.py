@@ -263,6 +263,15 @@ class Track:
         # Python-float copies for the scalar projection (numpy scalar indexing is slow).
         cols = (arrays[0], arrays[1], arrays[2], self._nx, self._ny, arrays[3], arrays[4])
         object.__setattr__(self, "_cols", tuple(a.tolist() for a in cols))
+        # Per-segment terms of ``_refine_one`` that depend on the samples only, computed
+        # once by the very operations it used to repeat per call (same floats).
+        x, y, nx, ny = arrays[1], arrays[2], self._nx, self._ny
+        dpx, dpy, dnx, dny = np.diff(x), np.diff(y), np.diff(nx), np.diff(ny)
+        seg = (dpx, dpy, dnx, dny, dpx * dny - dpy * dnx, nx[:-1] * dpy - ny[:-1] * dpx)
+        object.__setattr__(self, "_seg", tuple(a.tolist() for a in seg))
+        object.__setattr__(self, "_gust_terms", tuple(
+            (g.peak_speed_mps, g.s_center_m, g.decay_length_m, math.cos(g.toward_rad),
+             math.sin(g.toward_rad)) for g in self.gusts))
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -414,9 +423,9 @@ class Track:
         """Global-frame wind velocity (wx_mps, wy_mps) at s: sum of all gusts."""
         if isinstance(s_m, float | int):  # scalar fast path
             wx = wy = 0.0
-            for g in self.gusts:
-                w = g.peak_speed_mps * math.exp(-abs(s_m - g.s_center_m) / g.decay_length_m)
-                wx, wy = wx + w * math.cos(g.toward_rad), wy + w * math.sin(g.toward_rad)
+            for peak, center, decay, cos_t, sin_t in self._gust_terms:
+                w = peak * math.exp(-abs(s_m - center) / decay)
+                wx, wy = wx + w * cos_t, wy + w * sin_t
             return wx, wy
         s = np.asarray(s_m, dtype=float)
         wx, wy = np.zeros_like(s), np.zeros_like(s)
@@ -473,7 +482,7 @@ class Track:
             h = min(max(int(hint), 0), n - 1)
             lo, hi = max(0, h - LOCAL_WINDOW), min(n, h + LOCAL_WINDOW + 2)
             d2 = (self.x_m[lo:hi] - x_m) ** 2 + (self.y_m[lo:hi] - y_m) ** 2
-            i = int(np.argmin(d2))
+            i = int(d2.argmin())  # the method: np.argmin's wrapper costs ~1 µs
             edge = (i == 0 and lo > 0) or (i == hi - lo - 1 and hi < n)
             if not edge and d2[i] <= LOCAL_MAX_DIST_M**2:
                 k = lo + i
@@ -482,34 +491,37 @@ class Track:
         j, t, dy = self._refine_one(float(x_m), float(y_m), k)
         s_l, x_l, y_l, _, _, h_l, k_l = self._cols
         s = s_l[j] + t * (s_l[j + 1] - s_l[j])
-        lerp = [a[j] + t * (a[j + 1] - a[j]) for a in (x_l, y_l, h_l, k_l)]
         region = self.regions[bisect.bisect_right(self._starts, s) - 1].name
-        return Projection(s, dy, *lerp, j, region)
+        return Projection(s, dy, x_l[j] + t * (x_l[j + 1] - x_l[j]),
+                          y_l[j] + t * (y_l[j + 1] - y_l[j]),
+                          h_l[j] + t * (h_l[j + 1] - h_l[j]),
+                          k_l[j] + t * (k_l[j + 1] - k_l[j]), j, region)
 
     def _refine_one(self, qx: float, qy: float, k: int) -> tuple[int, float, float]:
         """Scalar twin of ``_refine`` in plain floats (≈ 8× faster for one point)."""
         _, x, y, nx, ny, _, _ = self._cols
+        dpx_l, dpy_l, dnx_l, dny_l, a_l, b0_l = self._seg
         best = None
         for j in range(max(0, k - 2), min(len(x) - 2, k + 1) + 1):
-            dpx, dpy = x[j + 1] - x[j], y[j + 1] - y[j]
-            dnx, dny = nx[j + 1] - nx[j], ny[j + 1] - ny[j]
+            dpx, dpy = dpx_l[j], dpy_l[j]
             rx, ry = qx - x[j], qy - y[j]
-            a = dpx * dny - dpy * dnx
-            b = dnx * ry - dny * rx - (nx[j] * dpy - ny[j] * dpx)
+            b = dnx_l[j] * ry - dny_l[j] * rx - b0_l[j]
             c = nx[j] * ry - ny[j] * rx
-            disc = b * b - 4 * a * c
+            disc = b * b - 4 * a_l[j] * c
             den = b + math.copysign(math.sqrt(max(disc, 0.0)), b)
-            t = -2 * c / den if den != 0 else math.nan
-            valid = disc >= 0 and -1e-9 <= t <= 1 + 1e-9
-            t = 0.0 if math.isnan(t) else t
-            t = min(max(t, 0.0), 1.0)
+            if den != 0:  # finite inputs: t is not NaN here
+                t = -2 * c / den
+                valid = disc >= 0 and -1e-9 <= t <= 1 + 1e-9
+                t = min(max(t, 0.0), 1.0)
+            else:  # no root: the segment start, never valid
+                t, valid = 0.0, False
             ex, ey = rx - t * dpx, ry - t * dpy
             d2 = ex * ex + ey * ey
             score = d2 if valid else d2 + 1e12
-            if best is None or score < best[0]:
-                mx, my = nx[j] + t * dnx, ny[j] + t * dny
-                best = (score, j, t, (ex * mx + ey * my) / math.hypot(mx, my))
-        return best[1], best[2], best[3]
+            if best is None or score < best:
+                best, jb, tb, exb, eyb = score, j, t, ex, ey
+        mx, my = nx[jb] + tb * dnx_l[jb], ny[jb] + tb * dny_l[jb]
+        return jb, tb, (exb * mx + eyb * my) / math.hypot(mx, my)
 
     def project_many(self, xs_m, ys_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised global projection: arrays (s_m, dy_m, index) for whole runs."""

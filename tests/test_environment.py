@@ -72,3 +72,28 @@ def test_window_errors_cancel_drift_and_see_gain():
     dx, dy, _ = window_errors(x, 0 * t, 0 * t, 1.05 * x, 0 * t, 0 * t, lag=30)
     assert np.allclose(dx, 0.09) and np.allclose(dy, 0.0)
     assert len(window_errors(x[:10], y[:10], yaw[:10], x[:10], y[:10], yaw[:10], 30)[0]) == 0
+
+
+def test_environment_equals_the_track_queries_exactly():
+    # RoadEnvironment inlines the scalar lookups: the same numbers as project, mu_at per
+    # wheel (CG arc length + wheel offset along the track) and wind_at, bit for bit
+    from vehicle_side.plant import Geometry, S
+
+    p = VehicleParams()
+    env_of = RoadEnvironment(TRACK, p)
+    geo = Geometry.of(p)
+    rng = np.random.default_rng(11)
+    hint = None
+    for s in np.sort(rng.uniform(0.0, TRACK.length_m, 300)):
+        x, y, h, _ = TRACK.pose_at(s)
+        state = initial_state(6.0, float(x) + rng.normal(0, 1.0), float(y) + rng.normal(0, 1.0),
+                              float(h) + rng.normal(0, 0.3))
+        env, proj = env_of(state, hint)
+        ref = TRACK.project(float(state[S.X]), float(state[S.Y]), hint)
+        assert proj == ref
+        rel = float(state[S.YAW]) - ref.heading_rad
+        c, sn = math.cos(rel), math.sin(rel)
+        mu = [TRACK.mu_at(ref.s_m + wx * c - wy * sn) for wx, wy in zip(geo.x, geo.y,
+                                                                           strict=True)]
+        np.testing.assert_array_equal(env, [*mu, *TRACK.wind_at(ref.s_m)])
+        hint = proj.index

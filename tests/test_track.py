@@ -478,3 +478,43 @@ def test_cli_plot_writes_png(cli, tmp_path):
     assert cli(["track", "plot", str(out)]) == 0
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_scalar_wind_is_the_sum_of_the_gust_formula_exactly():
+    for s in (0.0, 100.0, 250.3, TRACK.gusts[0].s_center_m, TRACK.length_m):
+        wx = wy = 0.0
+        for g in TRACK.gusts:
+            w = g.peak_speed_mps * math.exp(-abs(s - g.s_center_m) / g.decay_length_m)
+            wx, wy = wx + w * math.cos(g.toward_rad), wy + w * math.sin(g.toward_rad)
+        assert TRACK.wind_at(s) == (wx, wy)
+
+
+def test_scalar_projection_matches_its_segment_formula_on_many_points():
+    # _refine_one uses per-segment terms computed once; check it against the formula
+    # written out on the samples (foot parameter and cross-track error, bit for bit)
+    rng = np.random.default_rng(3)
+    xs, ys, nxs, nys = TRACK.x_m, TRACK.y_m, -np.sin(TRACK.heading_rad), np.cos(TRACK.heading_rad)
+    for k in rng.integers(2, TRACK.s_m.size - 3, 200):
+        qx = float(xs[k] + rng.normal(0, 1.0))
+        qy = float(ys[k] + rng.normal(0, 1.0))
+        j, t, dy = TRACK._refine_one(qx, qy, int(k))
+        best = None
+        for jj in range(k - 2, k + 2):
+            x0, y0, x1, y1 = (float(v) for v in (xs[jj], ys[jj], xs[jj + 1], ys[jj + 1]))
+            n0x, n0y, n1x, n1y = (float(v) for v in (nxs[jj], nys[jj], nxs[jj + 1], nys[jj + 1]))
+            dpx, dpy, dnx, dny = x1 - x0, y1 - y0, n1x - n0x, n1y - n0y
+            rx, ry = qx - x0, qy - y0
+            a = dpx * dny - dpy * dnx
+            b = dnx * ry - dny * rx - (n0x * dpy - n0y * dpx)
+            c = n0x * ry - n0y * rx
+            disc = b * b - 4 * a * c
+            den = b + math.copysign(math.sqrt(max(disc, 0.0)), b)
+            tt = -2 * c / den if den != 0 else math.nan
+            valid = disc >= 0 and -1e-9 <= tt <= 1 + 1e-9
+            tt = min(max(0.0 if math.isnan(tt) else tt, 0.0), 1.0)
+            ex, ey = rx - tt * dpx, ry - tt * dpy
+            score = ex * ex + ey * ey + (0.0 if valid else 1e12)
+            if best is None or score < best[0]:
+                mx, my = n0x + tt * dnx, n0y + tt * dny
+                best = (score, jj, tt, (ex * mx + ey * my) / math.hypot(mx, my))
+        assert (j, t, dy) == best[1:]

@@ -10,12 +10,15 @@ on the course's arcs (R ≥ 8 m), which is far below the region lengths.
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 
 import numpy as np
 
 from common.track import Projection, Track
 from vehicle_side.params import VehicleParams
 from vehicle_side.plant import Geometry, S
+
+_XY_YAW = [int(S.X), int(S.Y), int(S.YAW)]
 
 
 class RoadEnvironment:
@@ -25,6 +28,9 @@ class RoadEnvironment:
         self.track = track
         geo = Geometry.of(params or VehicleParams())
         self._wheels = tuple(zip(geo.x, geo.y, strict=True))
+        # region starts and μ as plain lists: Track.mu_at's scalar lookup, inlined (100 Hz)
+        self._starts = [r.s_start_m for r in track.regions]
+        self._mu = [r.mu for r in track.regions]
 
     def __call__(self, x: np.ndarray, hint: int | None = None) -> tuple[np.ndarray, Projection]:
         """Environment vector (layout :class:`~vehicle_side.plant.E`) and the CG's projection.
@@ -32,9 +38,17 @@ class RoadEnvironment:
         Pass the previous projection's ``index`` as ``hint`` for a fast local search.
         """
         track = self.track
-        proj = track.project(float(x[S.X]), float(x[S.Y]), hint)
-        rel = float(x[S.YAW]) - proj.heading_rad
+        px, py, yaw = x[_XY_YAW].tolist()
+        proj = track.project(px, py, hint)
+        s_cg = proj.s_m
+        rel = yaw - proj.heading_rad
         c, s = math.cos(rel), math.sin(rel)
-        mu = [track.mu_at(proj.s_m + wx * c - wy * s) for wx, wy in self._wheels]
-        wind = track.wind_at(proj.s_m)
-        return np.array(mu + list(wind)), proj
+        starts, mus = self._starts, self._mu
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = self._wheels
+        wx, wy = track.wind_at(s_cg)
+        return np.array([  # μ under each wheel, as track.mu_at(s_wheel)
+            mus[max(bisect_right(starts, s_cg + x0 * c - y0 * s) - 1, 0)],
+            mus[max(bisect_right(starts, s_cg + x1 * c - y1 * s) - 1, 0)],
+            mus[max(bisect_right(starts, s_cg + x2 * c - y2 * s) - 1, 0)],
+            mus[max(bisect_right(starts, s_cg + x3 * c - y3 * s) - 1, 0)],
+            wx, wy]), proj
