@@ -80,6 +80,23 @@ def _time_plant(plant, sim_seconds: float, env_of=None, repeat: int = 3) -> floa
     return best
 
 
+def _time_compiled_call(plant, calls: int, repeat: int = 3) -> float:
+    """Best-of-``repeat`` wall time per call of the compiled step alone (buffers already
+    filled with a drive's state), to split ``Plant.step`` into C and Python wrapper."""
+    from vehicle_side.actuator import V_REF_MPS
+    from vehicle_side.plant import initial_state, target_input, uniform_env
+
+    plant.step(initial_state(V_REF_MPS), target_input(0.05, 0.0), uniform_env(1.0))
+    run = plant._fast._eval
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            run()
+        best = min(best, time.perf_counter() - t0)
+    return best / calls
+
+
 def bench_plant(args: argparse.Namespace) -> int:
     from common.track import Track
     from vehicle_side.environment import RoadEnvironment
@@ -93,6 +110,8 @@ def bench_plant(args: argparse.Namespace) -> int:
     sim = args.sim_seconds
     wall_plant = _time_plant(compiled, sim, repeat=args.repeat)
     wall_env = _time_plant(compiled, sim, env_of=env_of, repeat=args.repeat)
+    calls = int(round(sim / compiled.dt_s))
+    c_call = _time_compiled_call(compiled, calls, repeat=args.repeat)
     sim_interp = min(sim, 5.0)  # the interpreter is slow: a shorter stretch, scaled
     wall_interp = _time_plant(interpreted, sim_interp, repeat=1) * sim / sim_interp
     result = {
@@ -101,6 +120,9 @@ def bench_plant(args: argparse.Namespace) -> int:
         "realtime_factor_interpreted": sim / wall_interp,
         "compiled": compiled.compiled,
         "us_per_sim_ms_plant_only": 1e6 * wall_plant / (sim * 1000.0),
+        "us_per_step_call": 1e6 * wall_plant / calls,
+        "us_per_compiled_call": 1e6 * c_call,
+        "us_per_env_lookup": 1e6 * (wall_env - wall_plant) / calls,
         "track_lookup_share": (wall_env - wall_plant) / wall_env,
         "speedup_compiled_vs_interpreted": wall_interp / wall_plant,
         "sim_seconds": sim,
@@ -118,6 +140,10 @@ def bench_plant(args: argparse.Namespace) -> int:
         print(f"plant alone (interpreted): {result['realtime_factor_interpreted']:.1f}x; "
               f"compiled is {result['speedup_compiled_vs_interpreted']:.0f}x faster")
         print(f"track lookups take {100 * result['track_lookup_share']:.0f} % of the loop")
+        print(f"per {result['step_ms']:g} ms call: Plant.step {result['us_per_step_call']:.1f} us "
+              f"(compiled C alone {result['us_per_compiled_call']:.1f} us; the rest is the "
+              f"Python loop and wrapper), environment lookup "
+              f"{result['us_per_env_lookup']:.1f} us")
     return 0
 
 
