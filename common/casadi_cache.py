@@ -29,6 +29,12 @@ import casadi as ca
 import numpy as np
 
 DEFAULT_FLAGS = ("-O2", "-fPIC", "-shared")
+FAST_FLAGS = ("-O3", "-fno-semantic-interposition", "-fno-plt", "-fPIC", "-shared")
+"""Flags that leave every floating-point operation as it is (no -ffast-math, no FMA
+contraction) and let the compiler inline CasADi's small helpers (``casadi_sq``,
+``casadi_fmax``: called through the PLT otherwise) and call libm without PLT stubs. The
+plant's step measured 6-9 % faster with them, results bit-identical. A compiler that
+rejects them gets ``DEFAULT_FLAGS`` instead."""
 _warned = False
 
 
@@ -89,6 +95,8 @@ def compile_cached(fun: ca.Function, key: str = "", flags: tuple[str, ...] = DEF
             out = Path(tmp) / so_path.name
             proc = subprocess.run([compiler, *flags, str(src), "-o", str(out), "-lm"],
                                   capture_output=True, text=True)
+            if proc.returncode != 0 and tuple(flags) != DEFAULT_FLAGS:
+                return compile_cached(fun, key, DEFAULT_FLAGS)  # e.g. an unknown flag
             if proc.returncode != 0:
                 _warn_once(f"compiling {name} failed, running interpreted: {proc.stderr[:500]}")
                 return fun

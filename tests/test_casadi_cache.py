@@ -64,3 +64,12 @@ def test_fast_function_accepts_what_np_ravel_accepts():
         fast(np.zeros(3), np.zeros(2))
     with pytest.raises(ValueError):
         fast(np.zeros((2, 3)), np.zeros(2))
+
+
+def test_rejected_flags_fall_back_to_the_default_flags(tmp_path, monkeypatch):
+    monkeypatch.setenv("SRPT_CACHE_DIR", str(tmp_path))
+    f = _fun("badflag")
+    g = cc.compile_cached(f, flags=("-fno-such-flag-here", "-fPIC", "-shared"))
+    assert g is not f  # compiled after all, with DEFAULT_FLAGS
+    a = np.array([0.1, 0.2, 0.3])
+    np.testing.assert_allclose(cc.FastFunction(g)(a)[0], a * a + np.sin(a), rtol=1e-14)

@@ -42,7 +42,7 @@ from enum import IntEnum
 import casadi as ca
 import numpy as np
 
-from common.casadi_cache import FastFunction, compile_cached
+from common.casadi_cache import FAST_FLAGS, FastFunction, compile_cached
 from vehicle_side.aero import aero_forces
 from vehicle_side.params import GRAVITY_MPS2, VehicleParams
 from vehicle_side.tyre import axle_tyres, tyre_forces
@@ -360,7 +360,8 @@ class Plant:
         self.n_substeps = n_substeps
         self.dt_s = n_substeps * PLANT_DT_S
         _, step = plant_functions(self.params, n_substeps)
-        fun = compile_cached(step, key=self.params.digest()) if compile else step
+        fun = (compile_cached(step, key=self.params.digest(), flags=FAST_FLAGS) if compile
+               else step)
         self.compiled = fun is not step
         self._fast = FastFunction(fun)
 
