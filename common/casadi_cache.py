@@ -33,8 +33,8 @@ FAST_FLAGS = ("-O3", "-fno-semantic-interposition", "-fno-plt", "-fPIC", "-share
 """Flags that leave every floating-point operation as it is (no -ffast-math, no FMA
 contraction) and let the compiler inline CasADi's small helpers (``casadi_sq``,
 ``casadi_fmax``: called through the PLT otherwise) and call libm without PLT stubs. The
-plant's step measured 6-9 % faster with them, results bit-identical. A compiler that
-rejects them gets ``DEFAULT_FLAGS`` instead."""
+plant's step measured 6-9 % faster with them (the NMPC's linearisation ~10 %), results
+bit-identical. A compiler that rejects them gets ``DEFAULT_FLAGS`` instead."""
 _warned = False
 
 

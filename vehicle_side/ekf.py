@@ -38,7 +38,7 @@ from functools import cached_property, lru_cache
 import casadi as ca
 import numpy as np
 
-from common.casadi_cache import FastFunction, compile_cached
+from common.casadi_cache import FAST_FLAGS, FastFunction, compile_cached
 from vehicle_side.params import VehicleParams
 from vehicle_side.sensors import N_MEAS, PAPER_STD, Meas, NoiseConfig, R_matrix
 
@@ -290,7 +290,7 @@ def ekf_functions(vp: VehicleParams, dt_s: float, n: int) -> dict[str, ca.Functi
 @lru_cache(maxsize=32)
 def _build(vp: VehicleParams, dt_s: float, n: int, which: str) -> FastFunction:
     fun = ekf_functions(vp, dt_s, n)[which]
-    return FastFunction(compile_cached(fun, key=vp.digest()))
+    return FastFunction(compile_cached(fun, key=vp.digest(), flags=FAST_FLAGS))
 
 
 def _compiled(params: EkfParams, n: int, which: str) -> FastFunction:

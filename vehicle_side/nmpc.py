@@ -67,7 +67,7 @@ from enum import IntEnum
 import casadi as ca
 import numpy as np
 
-from common.casadi_cache import FastFunction, compile_cached
+from common.casadi_cache import FAST_FLAGS, FastFunction, compile_cached
 from vehicle_side.params import GRAVITY_MPS2, VehicleParams
 from vehicle_side.tyre import TyreParams
 
@@ -366,7 +366,8 @@ class Nmpc:
         nb = len(p.blocks)
         nu, nc = NU * nb, 2 * N
         lin = compile_cached(condensed_linearisation(self.vp, p),
-                             key=self.vp.digest() + repr(replace(p, qp_solver="daqp")))
+                             key=self.vp.digest() + repr(replace(p, qp_solver="daqp")),
+                             flags=FAST_FLAGS)
         qp = ca.conic("nmpc_qp", p.qp_solver,
                       {"h": ca.Sparsity.dense(nu, nu), "a": ca.Sparsity.dense(nc, nu)},
                       dict(QP_OPTIONS[p.qp_solver], error_on_fail=False))

@@ -23,7 +23,6 @@ References
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import casadi as ca
@@ -80,8 +79,8 @@ def axle_tyres(p: VehicleParams) -> tuple[TyreParams, TyreParams]:
         (p.cornering_stiffness_front_npr, p.static_wheel_load_n(front=True)),
         (p.cornering_stiffness_rear_npr, p.static_wheel_load_n(front=False)),
     ):
-        p_ky2 = TyreParams.p_ky2
-        p_ky1 = 0.5 * c_axle / (fz0 * math.sin(2.0 * math.atan(1.0 / p_ky2)))
+        z = 1.0 / TyreParams.p_ky2  # F_z = F_z0
+        p_ky1 = 0.5 * c_axle / (fz0 * 2.0 * z / (1.0 + z * z))
         tyres.append(TyreParams(nominal_load_n=fz0, p_ky1=p_ky1))
     return tyres[0], tyres[1]
 
@@ -92,11 +91,18 @@ def _magic(b, c, d, e, x):
     return d * ca.sin(c * ca.atan(bx - e * (bx - ca.atan(bx))))
 
 
+def _cos_atan(x):
+    """cos(atan x) written as 1/√(1 + x²): the same function without two libm calls (the
+    MF weighting functions with C = 1 are cos(atan(·)); measured 20 % of the plant's C
+    time)."""
+    return 1.0 / ca.sqrt(1.0 + x * x)
+
+
 def cornering_stiffness(tp: TyreParams, fz):
-    """Lateral slip stiffness K_y(F_z), N/rad ([1] eq. 4.E25, camber terms dropped)."""
-    return tp.p_ky1 * tp.nominal_load_n * ca.sin(
-        2.0 * ca.atan(fz / (tp.p_ky2 * tp.nominal_load_n))
-    )
+    """Lateral slip stiffness K_y(F_z), N/rad ([1] eq. 4.E25, camber terms dropped):
+    p_Ky1 F_z0 sin(2 atan z) with z = F_z / (p_Ky2 F_z0), written as 2z / (1 + z²)."""
+    z = fz / (tp.p_ky2 * tp.nominal_load_n)
+    return tp.p_ky1 * tp.nominal_load_n * 2.0 * z / (1.0 + z * z)
 
 
 def tyre_forces(tp: TyreParams, kappa, alpha, fz, mu):
@@ -125,6 +131,6 @@ def tyre_forces(tp: TyreParams, kappa, alpha, fz, mu):
     b_y = cornering_stiffness(tp, fz) / (tp.c_y * d_y + eps)
     fy0 = _magic(b_y, tp.c_y, d_y, tp.e_y, alpha)
     # combined slip weighting ([1] eqs. 4.E50-4.E67 with C = 1 and no shifts)
-    g_xa = ca.cos(ca.atan(tp.r_bx1 * ca.cos(ca.atan(tp.r_bx2 * kappa)) * alpha))
-    g_yk = ca.cos(ca.atan(tp.r_by1 * ca.cos(ca.atan(tp.r_by2 * alpha)) * kappa))
+    g_xa = _cos_atan(tp.r_bx1 * _cos_atan(tp.r_bx2 * kappa) * alpha)
+    g_yk = _cos_atan(tp.r_by1 * _cos_atan(tp.r_by2 * alpha) * kappa)
     return g_xa * fx0, g_yk * fy0
