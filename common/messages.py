@@ -369,7 +369,8 @@ def encode(msg: Message) -> bytes:
     mtype = msg.TYPE
     fields = _FIELDS[mtype]
     values = msg.__dict__
-    if type(msg) is MESSAGE_TYPES[mtype] and len(values) == len(fields):
+    exact = type(msg) is MESSAGE_TYPES[mtype]
+    if exact and len(values) == len(fields):
         # a message's __dict__ holds its fields in field order (set so by __init__ and by
         # decode), which is the order on the wire
         d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": mtype, **values}
@@ -381,6 +382,8 @@ def encode(msg: Message) -> bytes:
     if len(data) > _LIMITS[mtype]:
         raise DecodeError(f"{mtype}: {len(data)} bytes encoded exceed the limit of "
                           f"{_size_limit(mtype)}")
+    if exact and type(msg) not in _HAS_MAP:  # decode(data) gives an equal message
+        _remember(data, msg)
     return data
 
 
@@ -480,9 +483,11 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
 
 
 _MEMO: dict[bytes, Message] = {}
-"""The last few messages decoded, by their bytes: decoding is a pure function of the
-bytes and a message without a map field is immutable, so equal bytes may share one. In one
-process the receiver of a delivery frame decodes the very bytes the proxy decoded."""
+"""The last few messages encoded or decoded, by their bytes: decoding is a pure function
+of the bytes, a message without a map field is immutable, and a validated message decodes
+from its encoding to an equal one, so equal bytes may share one. In one process (the
+in-memory bus) the proxy decodes the very bytes a node just encoded, and a node the
+frames and clocks the proxy just encoded; across processes the memo only misses."""
 _MEMO_SIZE = 32
 
 

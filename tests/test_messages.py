@@ -178,6 +178,38 @@ def test_field_table_lists_every_field_once():
     assert all(f.metadata["spec"] is not None for cls in TYPES for f in dataclasses.fields(cls))
 
 
+_REMEMBER = messages_mod._remember
+
+
+@pytest.fixture(autouse=True)
+def _decoder_without_memo(monkeypatch):
+    """Every decode in this module runs the decoder: the memo, which answers
+    decode(encode(m)) with m itself, is off (tested on its own below)."""
+    monkeypatch.setattr(messages_mod, "_remember", lambda data, msg: None)
+    monkeypatch.setattr(messages_mod, "_MEMO", {})
+
+
+def test_the_memo_answers_the_bytes_just_encoded_with_the_message_itself(monkeypatch):
+    """In one process the receiver decodes what was just encoded: an equal message, the very
+    object, without decoding; a message with a map field is never remembered (mutable), nor
+    bytes that were not encoded or decoded before."""
+    monkeypatch.setattr(messages_mod, "_remember", _REMEMBER)
+    for t, m in EXAMPLES.items():
+        raw = encode(m)
+        if t == "telemetry":
+            assert decode(raw) == m and decode(raw) is not m
+        else:
+            assert decode(raw) is m
+    state = EXAMPLES["state"]
+    other = dataclasses.replace(state, seq=state.seq + 1)
+    raw = pack(wire(other))  # the same bytes encode() would give, made by hand
+    assert raw not in messages_mod._MEMO
+    assert decode(raw) == other
+    for i in range(2 * messages_mod._MEMO_SIZE):  # bounded
+        encode(dataclasses.replace(state, seq=i))
+    assert len(messages_mod._MEMO) <= messages_mod._MEMO_SIZE + 1
+
+
 # --- round trips ---------------------------------------------------------------------------
 
 
