@@ -10,8 +10,10 @@ import pytest
 from vehicle_side.params import GRAVITY_MPS2, VehicleParams
 from vehicle_side.plant import (
     N_STATES,
+    N_INPUTS,
     Plant,
     S,
+    U,
     Y,
     initial_state,
     plant_functions,
@@ -21,6 +23,16 @@ from vehicle_side.plant import (
 )
 
 V_REF = 22 / 3.6
+
+
+def test_input_vectors_follow_the_layout():
+    u = rate_input(0.1, -2.0)
+    assert u.shape == (N_INPUTS,) and u[U.STEER_RATE] == 0.1 and u[U.ACCEL] == -2.0
+    assert u[U.STEER_TARGET] == 0.0 and u[U.STEER_GAIN] == 0.0
+    u = target_input(0.2, 0.5, gain_1ps=7.0)
+    assert u[U.STEER_TARGET] == 0.2 and u[U.STEER_GAIN] == 7.0 and u[U.ACCEL] == 0.5
+    assert u[U.STEER_RATE] == 0.0
+    assert target_input(0.2, 0.5)[U.STEER_GAIN] == VehicleParams().steer_servo_gain_1ps
 
 
 @pytest.fixture(scope="module")

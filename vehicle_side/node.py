@@ -84,7 +84,11 @@ def warm_up(cfg: RunConfig) -> None:
 
 _SX, _SY, _SYAW, _SU, _SV, _SR, _SSTEER = (int(i) for i in (S.X, S.Y, S.YAW, S.U, S.V, S.R,
                                                           S.STEER))
-_YSTEER_RATE, _YAY = int(Y.STEER_RATE), int(Y.AY)
+_YSTEER_RATE, _YAY, _YFYF, _YFYR = (int(i) for i in (Y.STEER_RATE, Y.AY, Y.FY_FRONT,
+                                                      Y.FY_REAR))
+_EST = [int(i) for i in (EX.X, EX.Y, EX.YAW, EX.VX, EX.BETA, EX.YAW_RATE, EX.FY_F, EX.FY_R,
+                         EX.STEER)]
+"""The EKF state's entries in the order of :meth:`VehicleNode._estimate`."""
 
 
 def _cell(v):
@@ -187,6 +191,8 @@ class VehicleNode(Node):
         self.processed = 0
         self._rows: list[tuple] = []
         self._y_last = np.zeros(N_OUTPUTS)
+        self._xl, self._yl = self.x.tolist(), self._y_last.tolist()  # the same, as floats
+        self._pub_due_us = self._next_pub_us()
         self._traj_file = None
         self._traj_lines: list[str] = []
         if out_dir:
@@ -214,37 +220,38 @@ class VehicleNode(Node):
         t1 = time.perf_counter()
         self._hint = proj.index
         est = self._estimate()  # the state at t_us as the vehicle believes it, once per tick
-        if t_us >= self._next_pub_us():
+        if t_us >= self._pub_due_us:
             self._publish_state(t_us, est)
             self._pub_k += 1
-        ex, ey, eyaw = float(est[0]), float(est[1]), float(est[2])
+            self._pub_due_us = self._next_pub_us()
+        ex, ey, eyaw = est[0], est[1], est[2]
         if not (math.isfinite(ex) and math.isfinite(ey) and math.isfinite(eyaw)):
             Pose2(ex, ey, eyaw)  # raises the ValueError naming the field, as it always did
         self._est_history.append((t_us, ex, ey, eyaw))  # a Pose2 only when one is looked up
         if self.srpt and t_us % self.nmpc_period_us == 0:
             self._run_nmpc(t_us, est)
         steer_cmd, accel, u = self._control()
-        x_prev, y_prev = self.x, self._y_last
+        xp, yp = self._xl, self._yl  # the state before the step, its outputs (floats)
         t2 = time.perf_counter()
-        self.x, y = self.plant.step(x_prev, u, env)
+        self.x, y = self.plant.step(self.x, u, env)
         t3 = time.perf_counter()
         self._y_last = y
-        if not np.isfinite(self.x).all():
+        self._xl, self._yl = xl, yl = self.x.tolist(), y.tolist()
+        if not math.isfinite(sum(xl)):  # a NaN or an inf anywhere makes the sum one
             raise FloatingPointError(f"vehicle: plant state not finite at t = {t_us} µs")
         cost = self.compute_s
         cost["track"] += t1 - t0
         cost["plant"] += t3 - t2
         if self.use_ekf:
-            self._sense_and_estimate(t_us, y, accel)
+            self._sense_and_estimate(accel)
             cost["ekf"] += time.perf_counter() - t3
         # the row as Python floats (and the int safe_stop): the same values, and repr() of
         # each is what the csv module wrote of repr(float(v)) (or of the value itself)
-        xp, yl = x_prev.tolist(), y.tolist()
         beta = math.atan2(xp[_SV], max(abs(xp[_SU]), 0.01))
         row = (t_us / 1e6, xp[_SX], xp[_SY], xp[_SYAW], xp[_SU], xp[_SV], xp[_SR],
                xp[_SSTEER], yl[_YSTEER_RATE], yl[_YAY], _cell(accel), _cell(steer_cmd),
                _cell(proj.s_m), _cell(proj.dy_m), int(self.safe_stop), beta,
-               float(y_prev[Y.FY_FRONT]), float(y_prev[Y.FY_REAR]), *(float(v) for v in est))
+               yp[_YFYF], yp[_YFYR], *est)
         self._rows.append(row)
         if self._traj_file is not None:
             self._traj_lines.append(",".join(map(repr, row)))
@@ -292,25 +299,25 @@ class VehicleNode(Node):
 
         The steer command is a target angle (lad, safe stop) or the NMPC's steer rate.
         """
-        x = self.x
+        x = self._xl
         if self.safe_stop:
-            steer, la = lookahead_steer(self.track, x[S.X], x[S.Y], x[S.YAW], x[S.U],
+            steer, la = lookahead_steer(self.track, x[_SX], x[_SY], x[_SYAW], x[_SU],
                                         self.lane_keeper, self._lk_hint)
             self._lk_hint = la.index
-            accel = max(-self.vc.safe_stop_decel_mps2, min(0.0, -self.hold.gain_1ps * x[S.U]))
+            accel = max(-self.vc.safe_stop_decel_mps2, min(0.0, -self.hold.gain_1ps * x[_SU]))
             return steer, accel, target_input(steer, accel, p=self.params)
         if self.srpt:
             steer_rate, accel = self._u_nmpc
             # the low-level longitudinal controller adds the running resistance, so that the
             # car accelerates as commanded (the NMPC's and the EKF's models have none)
-            ff = self.hold.resistance_mps2 * min(max(x[S.U], 0.0), 1.0)
+            ff = self.hold.resistance_mps2 * min(max(x[_SU], 0.0), 1.0)
             return steer_rate, accel, rate_input(steer_rate, accel + ff)
         cmd = self.newest.msg if self.newest is not None else None
         if isinstance(cmd, SteerCommand):
             target = min(cmd.speed_mps, self.v_ref)
-            steer, accel = cmd.steer_rad, self.hold.accel(x[S.U], target)
+            steer, accel = cmd.steer_rad, self.hold.accel(x[_SU], target)
         else:
-            steer, accel = 0.0, self.hold.accel(x[S.U], self.v_ref)
+            steer, accel = 0.0, self.hold.accel(x[_SU], self.v_ref)
         return steer, accel, target_input(steer, accel, p=self.params)
 
     # -- SRPT --------------------------------------------------------------------------------
@@ -320,23 +327,22 @@ class VehicleNode(Node):
         The EKF's state in srpt-ekf; the actual state (and plant forces) otherwise.
         """
         if self.ekf is not None:
-            e = self.ekf.x
-            return (e[EX.X], e[EX.Y], e[EX.YAW], e[EX.VX], e[EX.BETA], e[EX.YAW_RATE],
-                    e[EX.FY_F], e[EX.FY_R], e[EX.STEER])
-        x, y = self.x, self._y_last
-        return (x[S.X], x[S.Y], x[S.YAW], x[S.U], math.atan2(x[S.V], max(abs(x[S.U]), 0.01)),
-                x[S.R], y[Y.FY_FRONT], y[Y.FY_REAR], x[S.STEER])
+            e = self.ekf.x.tolist()
+            return tuple([e[i] for i in _EST])
+        x, y = self._xl, self._yl
+        return (x[_SX], x[_SY], x[_SYAW], x[_SU], math.atan2(x[_SV], max(abs(x[_SU]), 0.01)),
+                x[_SR], y[_YFYF], y[_YFYR], x[_SSTEER])
 
-    def _sense_and_estimate(self, t_us: int, y: np.ndarray, accel_cmd: float) -> None:
+    def _sense_and_estimate(self, accel_cmd: float) -> None:
         """Sensors at 100 Hz (SPEC §4) and the EKF: 10 predictions at 1 kHz, one update.
 
         The EKF's inputs are the commanded acceleration and the steer rate the actuator
         applied (the NMPC's command, or the servo's rate in a safe stop).
         """
-        x = self.x
-        truth = np.array([y[Y.AY], x[S.R], x[S.U], x[S.STEER]])
+        x, yl = self._xl, self._yl
+        truth = np.array([yl[_YAY], x[_SR], x[_SU], x[_SSTEER]])
         z = measure(truth, self.noise, self.sensor_rng)
-        self.ekf, info = step_10ms(self.ekf, ekf_input(y[Y.STEER_RATE], accel_cmd), z,
+        self.ekf, info = step_10ms(self.ekf, ekf_input(yl[_YSTEER_RATE], accel_cmd), z,
                                    self.ekf_params)
         if info.reset:
             self.ekf_resets += 1
@@ -398,16 +404,16 @@ class VehicleNode(Node):
 
     def _publish_state(self, t_us: int, est: tuple) -> None:
         """Downlink state: the estimate and the actual pose (oracle)."""
-        x = self.x
+        x = self._xl
         newest = self.newest
-        ex, ey, eyaw, ev, ebeta, er, efyf, efyr, esteer = (float(v) for v in est)
+        ex, ey, eyaw, ev, ebeta, er, efyf, efyr, esteer = est
         msg = VehicleState(
             sender=self.name, seq=self.down.next_seq(), t_send_us=t_us,
             est_x_m=ex, est_y_m=ey, est_yaw_rad=eyaw, est_speed_mps=ev, est_beta_rad=ebeta,
             est_yaw_rate_radps=er, est_fy_front_n=efyf, est_fy_rear_n=efyr,
             est_steer_rad=esteer,
-            oracle_x_m=float(x[S.X]), oracle_y_m=float(x[S.Y]),
-            oracle_yaw_rad=float(x[S.YAW]), oracle_speed_mps=float(x[S.U]),
+            oracle_x_m=x[_SX], oracle_y_m=x[_SY], oracle_yaw_rad=x[_SYAW],
+            oracle_speed_mps=x[_SU],
             echo_seq=newest.msg.seq if newest else -1,
             echo_t_send_us=newest.msg.t_send_us if newest else 0,
             echo_hold_us=t_us - self._newest_taken_us if newest else 0,

@@ -130,10 +130,7 @@ _DEFAULT_PARAMS = VehicleParams()
 
 def rate_input(steer_rate_radps: float, accel_mps2: float) -> np.ndarray:
     """Input vector for the steer-rate mode (the NMPC's δ̇ and a)."""
-    u = np.zeros(N_INPUTS)
-    u[U.STEER_RATE] = steer_rate_radps
-    u[U.ACCEL] = accel_mps2
-    return u
+    return np.array((steer_rate_radps, 0.0, 0.0, accel_mps2), dtype=float)  # layout U
 
 
 def target_input(
@@ -141,13 +138,9 @@ def target_input(
     p: VehicleParams | None = None,
 ) -> np.ndarray:
     """Input vector for the steer-target mode (a driver's steer command, rate-limited)."""
-    u = np.zeros(N_INPUTS)
-    u[U.STEER_TARGET] = steer_target_rad
     if gain_1ps is None:
         gain_1ps = (p or _DEFAULT_PARAMS).steer_servo_gain_1ps
-    u[U.STEER_GAIN] = gain_1ps
-    u[U.ACCEL] = accel_mps2
-    return u
+    return np.array((0.0, steer_target_rad, gain_1ps, accel_mps2), dtype=float)  # layout U
 
 
 def uniform_env(mu: float = 1.0, wind_x_mps: float = 0.0, wind_y_mps: float = 0.0) -> np.ndarray:
