@@ -29,12 +29,16 @@ import casadi as ca
 import numpy as np
 
 DEFAULT_FLAGS = ("-O2", "-fPIC", "-shared")
-FAST_FLAGS = ("-O3", "-fno-semantic-interposition", "-fno-plt", "-fPIC", "-shared")
+FAST_FLAGS = ("-O3", "-fno-math-errno", "-fno-semantic-interposition", "-fno-plt", "-fPIC",
+              "-shared")
 """Flags that leave every floating-point operation as it is (no -ffast-math, no FMA
 contraction) and let the compiler inline CasADi's small helpers (``casadi_sq``,
-``casadi_fmax``: called through the PLT otherwise) and call libm without PLT stubs. The
-plant's step measured 6-9 % faster with them (the NMPC's linearisation ~10 %), results
-bit-identical. A compiler that rejects them gets ``DEFAULT_FLAGS`` instead."""
+``casadi_fmax``: called through the PLT otherwise), call libm without PLT stubs, and
+inline sqrt (no errno to set: CasADi never reads it). The plant's step measured 6-9 %
+faster with them, the NMPC's linearisation ~10 %, ``-fno-math-errno`` alone 2-7 % more;
+results bit-identical (the four reference laps; the tyre model no longer has the
+cos(atan) that gcc rewrites under that flag). A compiler that rejects them gets
+``DEFAULT_FLAGS`` instead."""
 _warned = False
 
 
