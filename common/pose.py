@@ -59,6 +59,10 @@ class Pose2:
     yaw_rad: float
 
     def __post_init__(self) -> None:
+        x, y, yaw = self.x_m, self.y_m, self.yaw_rad
+        if type(x) is float and type(y) is float and type(yaw) is float and (
+                math.isfinite(x + y + yaw)):  # plain finite floats (a NaN or an inf, or
+            return  # a sum overflowing, go the long way): nothing to check or convert
         for name in ("x_m", "y_m", "yaw_rad"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer):

@@ -396,10 +396,30 @@ class Track:
     def pose_at(self, s_m):
         """(x_m, y_m, heading_rad, curvature_1pm) at arc length s, clipped to [0, length].
 
-        Vectorised (arrays in, arrays out); linear interpolation of the samples.
+        Vectorised (arrays in, arrays out); linear interpolation of the samples. A scalar
+        (float or int) gets floats: ``np.interp``'s arithmetic done in Python floats (the
+        human model calls this at 30 Hz; four ``np.interp`` calls cost ~10 µs).
         """
+        if type(s_m) is float or type(s_m) is int:
+            return self._pose_at_one(float(s_m))
         return tuple(np.interp(s_m, self.s_m, a)
                      for a in (self.x_m, self.y_m, self.heading_rad, self.curvature_1pm))
+
+    def _pose_at_one(self, s: float) -> tuple[float, float, float, float]:
+        """Scalar twin of :meth:`pose_at`, the same numbers as ``np.interp``: the end
+        values outside [s_0, s_end] (and at s_end), else slope·(s − s_j) + f_j with the
+        slope (f_{j+1} − f_j)/(s_{j+1} − s_j) on the sample interval holding s."""
+        s_l, x_l, y_l, _, _, h_l, k_l = self._cols
+        cols = (x_l, y_l, h_l, k_l)
+        if s != s:  # NaN, as np.interp gives it
+            return (math.nan,) * 4
+        if s <= s_l[0]:
+            return tuple(c[0] for c in cols)
+        if s >= s_l[-1]:
+            return tuple(c[-1] for c in cols)
+        j = bisect.bisect_right(s_l, s) - 1
+        ds, d = s_l[j + 1] - s_l[j], s - s_l[j]
+        return tuple((c[j + 1] - c[j]) / ds * d + c[j] for c in cols)
 
     def region_index(self, s_m) -> np.ndarray:
         """Index into ``regions`` for each s; -1 outside [0, length]."""

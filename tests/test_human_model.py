@@ -286,6 +286,9 @@ def test_pose_arrays_and_validation():
             Pose2(**args)
     with pytest.raises(ValueError, match="Pose2.x_m"):
         Pose2("1", 0.0, 0.0)
+    with pytest.raises(ValueError, match="Pose2.yaw_rad"):
+        Pose2(0.0, 0.0, -math.inf)
+    assert Pose2(1e308, 1e308, 0.0).y_m == 1e308  # finite, though the sum overflows
 
 
 # --- round trip ---------------------------------------------------------------------------

@@ -9,8 +9,8 @@ import pytest
 
 from vehicle_side.params import GRAVITY_MPS2, VehicleParams
 from vehicle_side.plant import (
-    N_STATES,
     N_INPUTS,
+    N_STATES,
     Plant,
     S,
     U,

@@ -518,3 +518,20 @@ def test_scalar_projection_matches_its_segment_formula_on_many_points():
                 mx, my = n0x + tt * dnx, n0y + tt * dny
                 best = (score, jj, tt, (ex * mx + ey * my) / math.hypot(mx, my))
         assert (j, t, dy) == best[1:]
+
+
+def test_scalar_pose_at_gives_np_interps_numbers():
+    """The scalar path (floats, for the human model at 30 Hz) against np.interp: random
+    points, every sample, its neighbours, beyond both ends, ±inf and NaN."""
+    s = TRACK.s_m
+    rng = np.random.default_rng(3)
+    qs = np.concatenate([rng.uniform(-5, TRACK.length_m + 5, 20000), s,
+                         np.nextafter(s, np.inf), np.nextafter(s, -np.inf),
+                         [-np.inf, np.inf, np.nan, -0.0]])
+    cols = (TRACK.x_m, TRACK.y_m, TRACK.heading_rad, TRACK.curvature_1pm)
+    for q in qs.tolist():
+        got = TRACK.pose_at(q)
+        want = [float(np.interp(q, s, c)) for c in cols]
+        assert all(type(g) is float for g in got)
+        assert np.array_equal(got, want, equal_nan=True), q
+    assert TRACK.pose_at(3) == TRACK.pose_at(3.0)
