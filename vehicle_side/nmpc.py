@@ -8,8 +8,8 @@ force curves use the paper's cornering stiffness (Table ``vehicleParameters``) a
 μ m_axle g as peak, the same shape factor as the plant's tyres (:mod:`vehicle_side.tyre`).
 
 Optimal control problem, horizon ``horizon_s`` = 1 s in ``n_steps`` = 20 intervals, RK4 with
-``substeps`` per interval, the inputs move-blocked [3] (``input_blocks``: one input pair per
-two intervals, 20 unknowns instead of 40)::
+``substeps`` per interval, the inputs move-blocked [3] (``input_blocks``: one input pair for
+each of the first two 100 ms, then per 200 ms; 12 unknowns instead of 40)::
 
     min  Σ_k (v_k − V_ref)²/σ_v² + δ̇_k²/σ_δ̇² + a_k²/σ_a² + e_lat,k²/σ_path²   (each / N)
          + e_lon,N²/σ_lon² + e_lat,N²/σ_lat² + e_ψ,N²/σ_ψ²
@@ -35,13 +35,16 @@ stage by stage) and solved by a dense active-set solver, DAQP [2] by default (qp
 selectable), through CasADi's ``conic``; bounds, linearisation and QP form one CasADi
 Function of (U, P) called through ``Function.buffer()`` (no DM conversions), the
 linearisation compiled to C and cached (:mod:`common.casadi_cache`). Measured on this
-machine (2000 solves replayed from a lap): 88 µs per solve with the move blocking against
-160 µs without it (the QP: 14 against 38 µs; the Hessian JᵀJ, a quarter), and 0.24 ms
-for the unblocked solve with its earlier Python path; 1.0 ms for the multiple-shooting
-formulation with HPIPM that came before, whose PyPI build runs BLASFEO's generic target
-(~50 µs per interior-point iteration). The blocking tracks the lap a little better, not
-worse (max |ΔY| 0.358 against 0.368 m, paper delay; a guess at why: a first input held
-over 100 ms instead of 50 makes the plan less eager). Every solve is checked by its KKT
+machine (3600 solves replayed from a lap, side by side): 76 µs per solve with these
+blocks, 90 µs with ten blocks of 100 ms, 160 µs without blocking (the QP alone: 38 µs
+with 40 unknowns, 14 with 20), 0.24 ms for the unblocked solve with its earlier Python
+path; 1.0 ms for the multiple-shooting formulation with HPIPM that came before, whose PyPI
+build runs BLASFEO's generic target (~50 µs per interior-point iteration). What remains
+is mostly the 20 interval Jacobians (~36 µs). Blocked, the lap is tracked a little
+better, not worse: max |ΔY| 0.357 m against 0.368 m unblocked (paper delay; the ten
+100 ms blocks give 0.358 m and the same regions to 3 decimals). The first block decides
+it: a first block of one interval behaves like no blocking (0.368 m); a guess at why is
+that a first input held over 100 ms makes the plan less eager. Every solve is checked by its KKT
 conditions (the solver's status is not available through a buffer call,
 :meth:`Nmpc._accept`): on a failure (or a non-finite result) the controller returns the
 previous plan, shifted — the fallback — and after ``max_failures`` consecutive failures it
@@ -124,7 +127,7 @@ class NmpcParams:
     accel_min_mps2: float = -3.0
     accel_max_mps2: float = 1.0
     steer_max_rad: float = math.radians(35.0)
-    input_blocks: tuple[int, ...] = (2,) * 10
+    input_blocks: tuple[int, ...] = (2, 2, 4, 4, 4, 4)
     """Move blocking: how many consecutive intervals share one input (δ̇, a), first block
     first; the blocks cover the horizon (sum = ``n_steps``). The states, the stage costs
     and the state constraints stay on all ``n_steps`` nodes; only the QP's unknowns are
