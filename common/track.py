@@ -522,17 +522,21 @@ class Track:
         _, x, y, nx, ny, _, _ = self._cols
         dpx_l, dpy_l, dnx_l, dny_l, a_l, b0_l = self._seg
         best = None
-        for j in range(max(0, k - 2), min(len(x) - 2, k + 1) + 1):
+        # (conditional expressions stand for max(v, 0.0) and min(v, 1.0) with their exact
+        # semantics, the first argument unless the other is strictly beyond it)
+        last = len(x) - 2
+        for j in range(k - 2 if k > 2 else 0, (last if last < k + 1 else k + 1) + 1):
             dpx, dpy = dpx_l[j], dpy_l[j]
             rx, ry = qx - x[j], qy - y[j]
             b = dnx_l[j] * ry - dny_l[j] * rx - b0_l[j]
             c = nx[j] * ry - ny[j] * rx
             disc = b * b - 4 * a_l[j] * c
-            den = b + math.copysign(math.sqrt(max(disc, 0.0)), b)
+            den = b + math.copysign(math.sqrt(0.0 if 0.0 > disc else disc), b)
             if den != 0:  # finite inputs: t is not NaN here
                 t = -2 * c / den
                 valid = disc >= 0 and -1e-9 <= t <= 1 + 1e-9
-                t = min(max(t, 0.0), 1.0)
+                t = 0.0 if 0.0 > t else t
+                t = 1.0 if 1.0 < t else t
             else:  # no root: the segment start, never valid
                 t, valid = 0.0, False
             ex, ey = rx - t * dpx, ry - t * dpy

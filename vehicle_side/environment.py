@@ -32,13 +32,18 @@ class RoadEnvironment:
         self._starts = [r.s_start_m for r in track.regions]
         self._mu = [r.mu for r in track.regions]
 
-    def __call__(self, x: np.ndarray, hint: int | None = None) -> tuple[np.ndarray, Projection]:
+    def __call__(self, x: np.ndarray | list[float], hint: int | None = None
+                 ) -> tuple[np.ndarray, Projection]:
         """Environment vector (layout :class:`~vehicle_side.plant.E`) and the CG's projection.
 
-        Pass the previous projection's ``index`` as ``hint`` for a fast local search.
+        ``x``: the plant state, an array or the list of its floats. Pass the previous
+        projection's ``index`` as ``hint`` for a fast local search.
         """
         track = self.track
-        px, py, yaw = x[_XY_YAW].tolist()
+        if type(x) is list:
+            px, py, yaw = x[_XY_YAW[0]], x[_XY_YAW[1]], x[_XY_YAW[2]]
+        else:
+            px, py, yaw = x[_XY_YAW].tolist()
         proj = track.project(px, py, hint)
         s_cg = proj.s_m
         rel = yaw - proj.heading_rad

@@ -216,7 +216,7 @@ class VehicleNode(Node):
         self._take_uplink(t_us, delivered.get(keys.UP, []))
         self._watchdog(t_us)
         t0 = time.perf_counter()
-        env, proj = self.env_of(self.x, self._hint)
+        env, proj = self.env_of(self._xl, self._hint)
         t1 = time.perf_counter()
         self._hint = proj.index
         est = self._estimate()  # the state at t_us as the vehicle believes it, once per tick
@@ -249,7 +249,9 @@ class VehicleNode(Node):
         # each is what the csv module wrote of repr(float(v)) (or of the value itself)
         beta = math.atan2(xp[_SV], max(abs(xp[_SU]), 0.01))
         row = (t_us / 1e6, xp[_SX], xp[_SY], xp[_SYAW], xp[_SU], xp[_SV], xp[_SR],
-               xp[_SSTEER], yl[_YSTEER_RATE], yl[_YAY], _cell(accel), _cell(steer_cmd),
+               xp[_SSTEER], yl[_YSTEER_RATE], yl[_YAY],
+               accel if type(accel) is float else _cell(accel),
+               steer_cmd if type(steer_cmd) is float else _cell(steer_cmd),
                _cell(proj.s_m), _cell(proj.dy_m), int(self.safe_stop), beta,
                yp[_YFYF], yp[_YFYR], *est)
         self._rows.append(row)
