@@ -6,6 +6,13 @@ per wall second. Side by side in the same run it measures the plant alone (compi
 the plant with the track lookups a vehicle node needs (μ under each wheel, wind), and the
 plant through CasADi's interpreter, and prints their ratios.
 
+``srpt bench run`` drives one whole lap per transport on the virtual clock and prints its
+real-time factor overall — the wall time of ``tools.runner.run``: building the nodes
+(the plant's and the NMPC's compiled code loaded from the cache), the tick loop, the
+results — and in the tick loop alone, with the NMPC's solve times and the wall time of
+each numerical core. In-process the Python modules are imported before the timing; over
+Zenoh "overall" includes starting the three node processes.
+
 ``srpt bench proxy`` sends vehicle states through a wall-clock proxy over Zenoh on
 loopback and prints how late they arrive against their send time plus the applied delay
 (:mod:`tools.proxy_accuracy`).
@@ -159,6 +166,12 @@ def bench_run(args: argparse.Namespace) -> int:
     for t in transports:
         if t not in ("inprocess", "zenoh"):
             raise ValueError(f"unknown transport {t!r}")
+    # The modules the nodes are built from, imported before any lap is timed (runner
+    # imports them lazily, which would put ~0.3 s of imports into the first lap only).
+    # Building the plant and the NMPC (their compiled code loaded from the cache) is timed.
+    import netem.proxy  # noqa: F401
+    import operator_side.node  # noqa: F401
+    import vehicle_side.node  # noqa: F401
     out = args.out_dir or tempfile.mkdtemp(prefix="srpt-bench-")
     result: dict = {"mode": args.mode, "delay": args.delay, "seed": args.seed,
                     "noise_set": args.noise_set, "runs": {}}
