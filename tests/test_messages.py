@@ -371,22 +371,33 @@ def test_random_bytes_are_rejected(data):
     rejected(data)
 
 
-@FAST
-@given(m=ANY_MESSAGE, edits=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255),
-                                               st.sampled_from(["set", "insert", "delete"])),
-                                     min_size=1, max_size=4))
-def test_damaged_bytes_are_rejected_or_decode_to_a_valid_message(m, edits):
-    raw = bytearray(encode(m))
+def edit_list(min_size: int):
+    """Byte edits (position, byte, set/insert/delete) for :func:`damaged`."""
+    return st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255),
+                              st.sampled_from(["set", "insert", "delete"])),
+                    min_size=min_size, max_size=4)
+
+
+def damaged(raw: bytes, edits) -> bytes:
+    """``raw`` with the edits applied (positions modulo the current length)."""
+    out = bytearray(raw)
     for pos, byte, op in edits:
-        i = pos % len(raw)
+        i = pos % len(out)
         if op == "set":
-            raw[i] = byte
+            out[i] = byte
         elif op == "insert":
-            raw.insert(i, byte)
-        elif len(raw) > 1:
-            del raw[i]
+            out.insert(i, byte)
+        elif len(out) > 1:
+            del out[i]
+    return bytes(out)
+
+
+@FAST
+@given(m=ANY_MESSAGE, edits=edit_list(1))
+def test_damaged_bytes_are_rejected_or_decode_to_a_valid_message(m, edits):
+    raw = damaged(encode(m), edits)
     try:
-        back = decode(bytes(raw))
+        back = decode(raw)
     except DecodeError:
         return
     assert decode(encode(back)) == back  # a flipped float digit is still a valid message
@@ -784,20 +795,9 @@ def same_as_reference(data: bytes) -> None:
 
 
 @FAST
-@given(m=ANY_MESSAGE, edits=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255),
-                                               st.sampled_from(["set", "insert", "delete"])),
-                                     min_size=0, max_size=4))
+@given(m=ANY_MESSAGE, edits=edit_list(0))
 def test_decode_agrees_with_the_reference_on_damaged_bytes(m, edits):
-    raw = bytearray(encode(m))
-    for pos, byte, op in edits:
-        i = pos % len(raw)
-        if op == "set":
-            raw[i] = byte
-        elif op == "insert":
-            raw.insert(i, byte)
-        elif len(raw) > 1:
-            del raw[i]
-    same_as_reference(bytes(raw))
+    same_as_reference(damaged(encode(m), edits))
 
 
 @FAST

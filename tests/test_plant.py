@@ -156,14 +156,20 @@ def test_steer_end_stop(plant, params):
     assert x[S.STEER] <= params.steer_max_rad + params.steer_rate_max_radps * 1e-3
 
 
-def test_compiled_matches_casadi_virtual_machine(plant, params):
-    _, step = plant_functions(params, n_substeps=10)
-    rng = np.random.default_rng(3)
+def cornering_start_and_random_inputs(seed: int, n: int = 5):
+    """A state in a turn at V_Ref and ``n`` random (input, environment) pairs."""
+    rng = np.random.default_rng(seed)
     x = initial_state(V_REF)
     x[S.V], x[S.R], x[S.STEER] = 0.2, 0.3, 0.05
-    for _ in range(5):
-        u = target_input(rng.uniform(-0.2, 0.2), rng.uniform(-3, 1))
-        env = uniform_env(rng.uniform(0.3, 1.0), rng.uniform(-10, 10), rng.uniform(-10, 10))
+    return x, [(target_input(rng.uniform(-0.2, 0.2), rng.uniform(-3, 1)),
+                uniform_env(rng.uniform(0.3, 1.0), rng.uniform(-10, 10), rng.uniform(-10, 10)))
+               for _ in range(n)]
+
+
+def test_compiled_matches_casadi_virtual_machine(plant, params):
+    _, step = plant_functions(params, n_substeps=10)
+    x, inputs = cornering_start_and_random_inputs(3)
+    for u, env in inputs:
         fast, _ = plant.step(x, u, env)
         ref = np.array(step(x, u, env)[0]).ravel()
         np.testing.assert_allclose(fast, ref, rtol=1e-10, atol=1e-12)
@@ -185,12 +191,8 @@ def test_step_equals_its_sx_expansion_exactly(params):
     # must give the very same numbers: the same operations in the same order.
     _, step = plant_functions(params, n_substeps=3)
     expanded = step.expand()
-    rng = np.random.default_rng(5)
-    x = initial_state(V_REF)
-    x[S.V], x[S.R], x[S.STEER] = 0.2, 0.3, 0.05
-    for _ in range(5):
-        u = target_input(rng.uniform(-0.2, 0.2), rng.uniform(-3, 1))
-        env = uniform_env(rng.uniform(0.3, 1.0), rng.uniform(-10, 10), rng.uniform(-10, 10))
+    x, inputs = cornering_start_and_random_inputs(5)
+    for u, env in inputs:
         a = [np.array(v).ravel() for v in step(x, u, env)]
         b = [np.array(v).ravel() for v in expanded(x, u, env)]
         np.testing.assert_array_equal(a[0], b[0])
