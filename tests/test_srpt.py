@@ -33,8 +33,9 @@ SPEED_MARGIN_MPS = 0.08
 """Plant speed above V_Ref tolerated in closed loop (1.3 %). The NMPC bounds its *model's*
 v_x; the plant differs (wheel slip, load transfer, 20 ms input hold between solves), most of
 all in region G where the car slides on μ = 0.33, which the NMPC's μ = 1 model does not
-know: measured 0.047 m/s there with the low-level resistance feed-forward (0.006 m/s
-before it, when drag and rolling resistance held the car back)."""
+know: measured 0.047 m/s there with the low-level resistance feed-forward and the
+unblocked NMPC (0.006 m/s before the feed-forward, when drag and rolling resistance held
+the car back); 0.002 m/s in G and 0.006 m/s over the lap with the move-blocked NMPC."""
 NMPC_EVERY = 2  # plant steps of 10 ms per NMPC solve (50 Hz)
 DT_NMPC = 1.0 / NMPC_RATE_HZ
 
@@ -127,7 +128,7 @@ def test_lap_limits_hold(srpt_lap):
     assert s["completed"] and not s["off_course"]
     assert s["nmpc"]["failures"] == 0 and s["nmpc"]["stops"] == 0 and s["safe_stops"] == 0
     assert s["nmpc"]["solves"] == pytest.approx(NMPC_RATE_HZ * s["sim_time_s"], abs=2)
-    # measured: 20.000 °/s (at the limit), −0.958 / +0.641 m/s², 6.1170 m/s
+    # measured: 20.000 °/s (at the limit), −1.059 / +0.446 m/s², 6.1176 m/s
     assert s["steer_rate_max_radps"] <= STEER_RATE_MAX + EPS
     assert s["accel_min_mps2"] >= A_MIN - EPS
     assert s["accel_max_mps2"] <= A_MAX + EPS
@@ -150,15 +151,16 @@ def test_srpt_keeps_the_double_lane_change_where_lad_leaves_it(srpt_lap, out_dir
     assert lad["off_course"] or lad["regions"]["C"]["dy_max_m"] > 5.0
     assert lad["regions"]["B"]["dy_max_m"] < 1.0  # it was on the road before C (0.78 m)
     s, _ = srpt_lap
-    assert s["regions"]["C"]["dy_max_m"] < 0.3  # measured 0.118 m
+    assert s["regions"]["C"]["dy_max_m"] < 0.3  # measured 0.106 m
 
 
 @pytest.mark.slow
 def test_delay_hardly_changes_srpt(srpt_lap, out_dir, plant):
     """Observation III, second half: SRPT with delay ≈ SRPT without, in every region.
 
-    Measured |Δ max|ΔY|| ≤ 0.0093 m and |Δ RMS ΔY| ≤ 0.0100 m (both in G); tolerance
-    0.05 m, 5× that and half the paper-level 0.1 m.
+    Measured |Δ max|ΔY|| ≤ 0.0102 m and |Δ RMS ΔY| ≤ 0.0029 m (both in D; 0.0093 and
+    0.0100 m in G with the unblocked NMPC); tolerance 0.05 m, 5× that and half the
+    paper-level 0.1 m.
     """
     delayed, _ = srpt_lap
     prompt, _ = lap(out_dir, plant, delay="none")
@@ -257,14 +259,15 @@ def test_lap_speed_modulation(srpt_lap, track):
     """On the lap: V_Ref on the straight E; slower where the rate limit binds (B).
 
     B (R = 8 m with 3 m transitions) needs 39 °/s kinematically at V_Ref: measured min
-    speed 0.937 V_Ref, the steer rate at its limit 32 % of the time. E: mean 6.040 m/s,
-    1.2 % below V_Ref (the NMPC's model has no drag); tolerance 2 %.
+    speed 0.957 V_Ref, the steer rate at its limit 29 % of the time (0.937 and 32 % with
+    the unblocked NMPC), against 0.4 % below V_Ref on the straight E (mean 6.084 m/s; the
+    NMPC's model has no drag); tolerances 3 % below V_Ref in B, 2 % in E.
     """
     _, traj = srpt_lap
     e = region_mask(track, traj, "E")
     assert np.mean(traj["speed_mps"][e]) == pytest.approx(V_REF, rel=0.02)
     b = region_mask(track, traj, "B")
-    assert np.min(traj["speed_mps"][b]) < 0.96 * V_REF
+    assert np.min(traj["speed_mps"][b]) < 0.97 * V_REF
     assert np.max(np.abs(traj["steer_cmd_rad"][b])) > STEER_RATE_MAX - 1e-6
 
 
@@ -302,7 +305,7 @@ def test_global_and_relative_references_drive_alike(srpt_lap, out_dir, plant):
     glob, _ = srpt_lap
     rel, _ = lap(out_dir, plant, overrides=["operator.reference_frame=relative"])
     frames_g, frames_r = reference_frames(glob["run_dir"]), reference_frames(rel["run_dir"])
-    assert len(frames_g) > 1500 and set(frames_g) == {"global"}  # measured 1641
+    assert len(frames_g) > 1500 and set(frames_g) == {"global"}  # measured 1629
     assert len(frames_r) == len(frames_g) and set(frames_r) == {"relative"}
     for s in (glob, rel):
         assert s["completed"]
