@@ -209,11 +209,13 @@ class VehicleNode(Node):
         return -(-due // TICK_US) * TICK_US
 
     def next_send_us(self, direction: str) -> int:
-        return self._next_pub_us()
+        return self._pub_due_us  # _next_pub_us(), kept up to date when _pub_k moves on
 
     # -- one tick --------------------------------------------------------------------------
     def tick(self, t_us: int, delivered: dict[str, list[Delivered]]) -> None:
-        self._take_uplink(t_us, delivered.get(keys.UP, []))
+        ups = delivered.get(keys.UP)
+        if ups:
+            self._take_uplink(t_us, ups)
         self._watchdog(t_us)
         t0 = time.perf_counter()
         env, proj = self.env_of(self._xl, self._hint)
