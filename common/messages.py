@@ -1,4 +1,4 @@
-"""Typed messages and their msgpack codec (schema version 1).
+"""Typed messages and their msgpack codec (schema version 2).
 
 Every message is a msgpack map with ``"v"`` (schema version), ``"type"`` and the fields of
 its dataclass below; every message carries ``sender``, ``seq`` and ``t_send_us`` (the send
@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 
 import msgpack
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MAX_MESSAGE_BYTES = 65536
 """Largest accepted encoded message, bytes; a delivery frame, which wraps one, may be up to
 ``FRAME_BYTES`` larger."""
@@ -151,6 +151,17 @@ def _f(spec, doc: str = ""):
     return dataclasses.field(metadata={"spec": spec, "doc": doc})
 
 
+def _fd(default, spec, doc: str = ""):
+    """A field with a default (only last in a class: dataclass field order)."""
+    return dataclasses.field(default=default, metadata={"spec": spec, "doc": doc})
+
+
+def _promise():
+    """``next_send_us`` of the data messages: a :class:`Clock` promise carried along."""
+    return _fd(-1, TIME_US, "virtual clock: the sender's promise, as Clock.next_send_us, "
+               "carried by its last message of a step instead of a clock; -1: none")
+
+
 SENDER = _Str(64)
 SEQ = _Int(0, _I64)
 TIME_US = _Int(-_T_MAX_US, _T_MAX_US)
@@ -253,6 +264,7 @@ class VehicleState(Message):
     echo_t_send_us: int = _f(TIME_US, "that message's t_send_us (0 if none)")
     echo_hold_us: int = _f(_Int(0, _T_MAX_US), "time from its arrival to this send, µs")
     safe_stop: bool = _f(_Bool(), "the vehicle is in (or coming to) a safe stop")
+    next_send_us: int = _promise()
 
 
 @dataclass(frozen=True)
@@ -271,6 +283,7 @@ class ReferencePose(Message):
     speed_mps: float = _f(_Float(0.0, _SPEED_MPS), "speed cap V_Ref")
     basis_seq: int = _f(_Int(-1, _I64), "seq of the state message this was decided on")
     basis_t_us: int = _f(TIME_US, "t_send_us of that state message")
+    next_send_us: int = _promise()
 
 
 @dataclass(frozen=True)
@@ -282,6 +295,7 @@ class SteerCommand(Message):
     speed_mps: float = _f(_Float(0.0, _SPEED_MPS), "speed set-point V_Ref")
     basis_seq: int = _f(_Int(-1, _I64))
     basis_t_us: int = _f(TIME_US)
+    next_send_us: int = _promise()
 
 
 @dataclass(frozen=True)
@@ -289,8 +303,11 @@ class Clock(Message):
     """Progress promise for conservative synchronisation (virtual clock).
 
     From a node: it will send nothing more on this stream with ``t_send_us <
-    next_send_us``. Forwarded by the proxy with ``horizon_us`` set: every delivery due
-    before ``horizon_us`` has already been forwarded. ``final``: the stream has ended.
+    next_send_us`` (only after a step in which it sent no data message: one that it sent
+    carries the promise in its own ``next_send_us``). Forwarded by the proxy with
+    ``horizon_us`` set: every delivery due before ``horizon_us`` has already been
+    forwarded (a carried promise reaches the receiver as a frame's ``horizon_us``, or in a
+    clock when no copy is forwarded). ``final``: the stream has ended.
     """
 
     TYPE: ClassVar[str] = "clock"
@@ -332,6 +349,8 @@ class Delivery(Message):
     delay_us: int = _f(_Int(0, _T_MAX_US), "delay the proxy applied")
     copy: int = _f(_Int(0, 16), "0 original, 1.. duplicates")
     payload: bytes = _f(_Bytes(MAX_MESSAGE_BYTES), "the original encoded message")
+    horizon_us: int = _fd(-1, TIME_US, "virtual clock: as Clock.horizon_us, for the promise "
+                          "the wrapped message carried (on its last copy); -1: none")
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

@@ -7,10 +7,13 @@ to each message (``netem/proxy.py``).
 Time is integer microseconds. Two clocks (DESIGN.md principle 4):
 
 * **virtual** — simulated time, as fast as the CPU allows, deterministic. A node may run
-  its tick at t only when every delivery due before t is known: each sender promises, in
-  a :class:`~common.messages.Clock` message after each tick, to send nothing before
-  ``next_send_us``; the proxy forwards the promise as ``horizon_us = next_send_us + the
-  link's minimum delay``; a receiver at tick t needs ``horizon ≥ t`` on every input and
+  its tick at t only when every delivery due before t is known: each sender promises
+  after each tick to send nothing before ``next_send_us`` — in the ``next_send_us`` of
+  the last data message it sent in that tick, or else in a
+  :class:`~common.messages.Clock` message when the promise has moved on; the proxy
+  forwards the promise as ``horizon_us = next_send_us + the link's minimum delay`` (in
+  the frame of the message's last copy, or in a clock if no copy arrives); a receiver at
+  tick t needs ``horizon ≥ t`` on every input and
   then processes every delivery with ``t_deliver_us < t`` (strictly: a delivery due at
   t is processed at the next tick, which is what makes a zero-delay link deadlock-free).
   Because what a node sees depends only on time stamps, any interleaving of the nodes —
@@ -24,6 +27,7 @@ operator dies.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 import weakref
@@ -154,10 +158,18 @@ def read_log(path: Path) -> list[tuple[int, str, str, bytes]]:
 
 
 class Outbox:
-    """One outgoing stream (e.g. the vehicle's downlink): seq numbers, clocks, the log."""
+    """One outgoing stream (e.g. the vehicle's downlink): seq numbers, clocks, the log.
+
+    With ``carry_promise`` (the virtual clock) a data message is held until the end of the
+    node's step (:meth:`end_step`) and sent with the step's promise in its
+    ``next_send_us``, instead of a :class:`Clock` after it: one message instead of two. A
+    second data message in one step sends the first as it is.
+    """
 
     def __init__(self, transport: Transport, run_id: str, direction: str, sender: str,
-                 log: RunLog):
+                 log: RunLog, carry_promise: bool = False):
+        self.carry_promise = carry_promise
+        self._held: Message | None = None
         self.transport = transport
         self.run_id = run_id
         self.direction = direction
@@ -175,6 +187,31 @@ class Outbox:
         return s
 
     def send(self, msg: Message) -> None:
+        """Send ``msg`` (a data message is held to the end of the step, see the class)."""
+        if self.carry_promise and hasattr(msg, "next_send_us"):
+            if self._held is not None:
+                self._publish(self._held)
+            self._held = msg
+            return
+        self._publish(msg)
+
+    def end_step(self, t_us: int, promise_us: int) -> None:
+        """Virtual clock, after each tick: the held message with the promise, or a clock
+        if the promise says more than the last one."""
+        held, self._held = self._held, None
+        if held is not None:
+            self.promised_us = promise_us
+            self._publish(dataclasses.replace(held, next_send_us=promise_us))
+        elif promise_us != self.promised_us:  # a null message only when it says more
+            self.clock(t_us, promise_us)
+
+    def flush(self) -> None:
+        """Send a held message as it is (no promise)."""
+        held, self._held = self._held, None
+        if held is not None:
+            self._publish(held)
+
+    def _publish(self, msg: Message) -> None:
         key = self._keys.get(msg.TYPE)
         if key is None:
             key = self._keys[msg.TYPE] = keys.stream(self.run_id, self.direction, keys.TX,
@@ -189,8 +226,8 @@ class Outbox:
 
     def clock(self, t_us: int, next_send_us: int, final: bool = False) -> None:
         self.promised_us = next_send_us
-        self.send(Clock(sender=self.sender, seq=self.next_seq(), t_send_us=t_us,
-                        next_send_us=next_send_us, horizon_us=-1, final=final))
+        self._publish(Clock(sender=self.sender, seq=self.next_seq(), t_send_us=t_us,
+                            next_send_us=next_send_us, horizon_us=-1, final=final))
 
 
 class Inbox:
@@ -237,6 +274,8 @@ class Inbox:
             self.pending.append(Delivered(frame.t_deliver_us, frame.copy, msg.seq, msg,
                                           frame.delay_us, t))
             self.delivered += 1
+            if frame.horizon_us > self.horizon_us:  # the promise the message carried
+                self.horizon_us = frame.horizon_us
             self.wake.notify_all()
 
     def _reject(self, t_us: int, reason: str, payload: bytes) -> None:
@@ -346,7 +385,8 @@ class Node(ABC):
         return inbox
 
     def add_outbox(self, direction: str) -> Outbox:
-        box = Outbox(self.transport, self.run_id, direction, self.name, self.log)
+        box = Outbox(self.transport, self.run_id, direction, self.name, self.log,
+                     carry_promise=self.clock == "virtual")
         self.outboxes[direction] = box
         return box
 
@@ -448,6 +488,7 @@ class Node(ABC):
         self._loop_end_ns = time.perf_counter_ns()
         t = self.now_us()
         for box in self.outboxes.values():
+            box.flush()
             box.clock(t, NEVER, final=True)
 
     # -- readiness -------------------------------------------------------------------------
@@ -491,9 +532,7 @@ class Node(ABC):
         self.tick(t_us, delivered)
         if self.clock == "virtual":
             for direction, box in self.outboxes.items():
-                promise = self.next_send_us(direction)
-                if promise != box.promised_us:  # a null message only when it says more
-                    box.clock(t_us, promise)
+                box.end_step(t_us, self.next_send_us(direction))
 
 
 def run_node(node: Node, timeout_s: float = 20.0, stop: threading.Event | None = None) -> None:

@@ -47,6 +47,7 @@ class _Direction:
         self.final = False
         self.rejected = 0
         self.clocks = 0
+        self.promises_alone = 0  # promises carried by a message no copy of was forwarded
 
 
 class ProxyNode:
@@ -148,12 +149,7 @@ class ProxyNode:
         with d.lock:
             if isinstance(msg, Clock):
                 d.clocks += 1
-                horizon = NEVER if msg.next_send_us >= NEVER else msg.next_send_us + d.min_delay_us
-                out = Clock(sender=self.name, seq=d.seq, t_send_us=t_recv,
-                            next_send_us=msg.next_send_us, horizon_us=min(horizon, NEVER),
-                            final=msg.final)
-                d.seq += 1
-                self._publish(self._rx_key(direction, "clock"), encode(out), None)
+                self._forward_promise(direction, d, t_recv, msg.next_send_us, msg.final)
                 if msg.final:
                     d.final = True
                     if all(x.final for x in self.dirs.values()):
@@ -163,19 +159,41 @@ class ProxyNode:
             t_base = msg.t_send_us if self.clock == "virtual" else t_recv
             delays = d.model.transmit(t_base / 1e6, len(payload))
             rx_key = self._rx_key(direction, msg.TYPE)
+            promise = getattr(msg, "next_send_us", -1)  # a promise carried (virtual clock)
+            horizon = self._horizon(d, promise) if promise >= 0 else -1
             for copy, delay_s in enumerate(delays):
                 delay_us = max(int(round(delay_s * 1e6)), d.min_delay_us)
+                last = copy == len(delays) - 1  # the promise goes with the last copy
                 try:  # a valid message may still not fit a frame (time near the limit, size)
                     frame = encode(Delivery(sender=self.name, seq=d.seq, t_send_us=t_recv,
                                             t_deliver_us=t_base + delay_us, delay_us=delay_us,
-                                            copy=copy, payload=payload))
+                                            copy=copy, payload=payload,
+                                            horizon_us=horizon if last else -1))
                 except DecodeError as exc:
                     d.rejected += 1
                     self.log.write(t_recv, "rej", f"cannot forward: {exc}"[:200], payload[:256])
-                    return
+                    break
                 d.seq += 1
                 due = None if self.clock == "virtual" else t_recv + delay_us
                 self._publish(rx_key, frame, due)
+                if last:
+                    horizon = -1  # delivered with the frame
+            if horizon >= 0:  # lost, dropped or not forwardable: the promise still goes on
+                d.promises_alone += 1
+                self._forward_promise(direction, d, t_recv, promise, False)
+
+    @staticmethod
+    def _horizon(d: _Direction, next_send_us: int) -> int:
+        """The receiver's horizon for a sender's promise: + the link's minimum delay."""
+        return NEVER if next_send_us >= NEVER else min(next_send_us + d.min_delay_us, NEVER)
+
+    def _forward_promise(self, direction: str, d: _Direction, t_recv: int,
+                         next_send_us: int, final: bool) -> None:
+        """A clock with the horizon of a promise (the caller holds ``d.lock``)."""
+        out = Clock(sender=self.name, seq=d.seq, t_send_us=t_recv, next_send_us=next_send_us,
+                    horizon_us=self._horizon(d, next_send_us), final=final)
+        d.seq += 1
+        self._publish(self._rx_key(direction, "clock"), encode(out), None)
 
     def _publish(self, key: str, data: bytes, due_us: int | None) -> None:
         if due_us is None:
@@ -216,7 +234,8 @@ class ProxyNode:
         for d in self.dirs.values():
             with d.lock:
                 s = d.model.stats()
-                s.update(rejected=d.rejected, clocks=d.clocks, min_delay_s=d.model.min_delay_s)
+                s.update(rejected=d.rejected, clocks=d.clocks, promises_alone=d.promises_alone,
+                         min_delay_s=d.model.min_delay_s)
             out[d.name] = s
         if self.lateness_us:
             late = np.array(self.lateness_us) / 1e3

@@ -71,12 +71,13 @@ STATE = VehicleState(
     oracle_x_m=152.38811, oracle_y_m=-3.30102, oracle_yaw_rad=1.571630,
     oracle_speed_mps=6.11107,
     echo_seq=2399, echo_t_send_us=119_966_667, echo_hold_us=13_333, safe_stop=False,
+    next_send_us=120_070_000,
 )
 EXAMPLES: dict[str, Message] = {
     "state": STATE,
     "ref": ReferencePose(sender="operator", seq=2400, t_send_us=120_000_000, frame="global",
                          x_m=158.52, y_m=-3.41, yaw_rad=1.5707963, speed_mps=6.111,
-                         basis_seq=3595, basis_t_us=119_833_333),
+                         basis_seq=3595, basis_t_us=119_833_333, next_send_us=120_033_333),
     "steer": SteerCommand(sender="operator", seq=2400, t_send_us=120_000_000,
                           steer_rad=-0.0213, speed_mps=6.111, basis_seq=3595,
                           basis_t_us=119_833_333),
@@ -89,15 +90,15 @@ EXAMPLES: dict[str, Message] = {
                    text="NMPC solve failed (status 4); holding the previous plan"),
     "delivery": Delivery(sender="netem", seq=3601, t_send_us=120_033_333,
                          t_deliver_us=120_236_514, delay_us=203_181, copy=0,
-                         payload=encode(STATE)),
+                         payload=encode(STATE), horizon_us=120_170_000),
 }
-# Encoded sizes of EXAMPLES, bytes (measured, msgpack 1.1): state 401, ref 155, steer 120,
-# clock 89, telemetry 145, event 126, delivery 503 (= 401 payload + 102 frame).
+# Encoded sizes of EXAMPLES, bytes (measured, msgpack 1.1): state 419, ref 173, steer 134,
+# clock 89, telemetry 145, event 126, delivery 537 (= 419 payload + 118 frame).
 # The largest VehicleState with an ASCII sender (node names are key chunks [A-Za-z0-9_.-],
-# common/keys.py) and every int at 9 bytes is 485; the codec itself allows any printable
-# 64-character sender, and 64 four-byte characters make it 678.
-EXAMPLE_SIZES = {"state": 401, "ref": 155, "steer": 120, "clock": 89, "telemetry": 145,
-                 "event": 126, "delivery": 503}
+# common/keys.py) and every int at 9 bytes is 507; the codec itself allows any printable
+# 64-character sender, and 64 four-byte characters make it 700.
+EXAMPLE_SIZES = {"state": 419, "ref": 173, "steer": 134, "clock": 89, "telemetry": 145,
+                 "event": 126, "delivery": 537}
 
 
 def wire(m: Message) -> dict:
@@ -319,15 +320,15 @@ def test_telemetry_keeps_its_own_copy_of_values():
 def test_encoded_sizes():
     sizes = {t: len(encode(m)) for t, m in EXAMPLES.items()}
     assert sizes == EXAMPLE_SIZES
-    assert sizes["delivery"] == sizes["state"] + 102
+    assert sizes["delivery"] == sizes["state"] + 118
     big_ints = dict(seq=2**63 - 1, t_send_us=-(2**62), echo_seq=2**63 - 1,
-                    echo_t_send_us=-(2**62), echo_hold_us=2**62)
-    assert len(encode(dataclasses.replace(STATE, sender="x" * 64, **big_ints))) == 485
-    assert len(encode(dataclasses.replace(STATE, sender="\U0001f697" * 64, **big_ints))) == 678
+                    echo_t_send_us=-(2**62), echo_hold_us=2**62, next_send_us=2**62)
+    assert len(encode(dataclasses.replace(STATE, sender="x" * 64, **big_ints))) == 507
+    assert len(encode(dataclasses.replace(STATE, sender="\U0001f697" * 64, **big_ints))) == 700
     frame = dataclasses.replace(EXAMPLES["delivery"], sender="x" * 64, seq=2**63 - 1,
                                 t_send_us=2**62, t_deliver_us=2**62, delay_us=2**62, copy=16,
-                                payload=bytes(MAX_MESSAGE_BYTES))
-    assert len(encode(frame)) == MAX_MESSAGE_BYTES + 182 <= MAX_MESSAGE_BYTES + FRAME_BYTES
+                                payload=bytes(MAX_MESSAGE_BYTES), horizon_us=2**62)
+    assert len(encode(frame)) == MAX_MESSAGE_BYTES + 202 <= MAX_MESSAGE_BYTES + FRAME_BYTES
 
 
 NODE_NAME = st.text(st.sampled_from("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ"
@@ -458,8 +459,8 @@ def test_ext_types_are_rejected():
 # --- rejection: header, fields -------------------------------------------------------------
 
 
-@pytest.mark.parametrize("version", [0, 2, -1, 2**64 - 1, "1", None, True, 1.0, b"\x01", [1],
-                                     {"v": 1}], ids=repr)
+@pytest.mark.parametrize("version", [0, 1, 3, -1, 2**64 - 1, "2", None, True, 2.0, b"\x02",
+                                     [2], {"v": 2}], ids=repr)
 def test_other_versions_are_rejected(version):
     assert "schema version" in rejected(pack(wire(STATE) | {"v": version}))
 
@@ -484,7 +485,7 @@ def test_missing_type_is_rejected():
 
 def test_a_message_of_another_type_with_these_fields_is_rejected():
     reason = rejected(pack(wire(STATE) | {"type": "clock"}))
-    assert reason.startswith("clock: missing fields ['next_send_us'")
+    assert reason == "clock: missing fields ['horizon_us', 'final']"
 
 
 @pytest.mark.parametrize(("cls", "name"), FIELD_CASES)
@@ -690,7 +691,7 @@ def test_deeply_nested_structures_are_rejected_without_blowing_the_stack(depth, 
 
 def test_reasons_stay_short_for_huge_values():
     reason = rejected(pack(wire(STATE) | {"v": [[0] * 1000] * 60}))
-    assert reason == "schema version <list> not supported (want 1)"
+    assert reason == "schema version <list> not supported (want 2)"
     reason = rejected(pack(wire(STATE) | {"type": "s" * 4000}))
     assert len(reason) < 100
 
@@ -758,9 +759,9 @@ def reference_decode(data: bytes):
         if not isinstance(d, dict):
             raise DecodeError(f"top level must be a map, got {type(d).__name__}")
         version, mtype = d.pop("v", None), d.pop("type", None)
-        if type(version) is not int or version != 1:
+        if type(version) is not int or version != 2:
             raise DecodeError(f"schema version {messages_mod._show(version)} not supported "
-                              "(want 1)")
+                              "(want 2)")
         if not isinstance(mtype, str) or mtype not in MESSAGE_TYPES:
             raise DecodeError(f"unknown message type {messages_mod._show(mtype)}")
         limit = messages_mod._size_limit(mtype)
@@ -809,11 +810,11 @@ def test_decode_agrees_with_the_reference_on_junk_in_a_field(m, data, junk):
 
 
 @pytest.mark.parametrize("raw", [
-    b"", b"\xc1", b"\x80", b"\x81\xa1v\x01", pack({"v": 1, "type": "clock"}),
+    b"", b"\xc1", b"\x80", b"\x81\xa1v\x02", pack({"v": 2, "type": "clock"}),
     # repeated keys, top level (fixmap, map16) and with trailing bytes
-    b"\x83\xa1v\x01\xa1v\x01\xa4type\xa5clock",
-    b"\xde\x00\x03\xa1v\x01\xa1v\x01\xa4type\xa5clock",
-    b"\x83\xa1v\x01\xa1v\x01\xa4type\xa5clock\x00",
+    b"\x83\xa1v\x02\xa1v\x02\xa4type\xa5clock",
+    b"\xde\x00\x03\xa1v\x02\xa1v\x02\xa4type\xa5clock",
+    b"\x83\xa1v\x02\xa1v\x02\xa4type\xa5clock\x00",
 ], ids=repr)
 def test_decode_agrees_with_the_reference_on_edge_cases(raw):
     same_as_reference(raw)

@@ -8,6 +8,7 @@ the delay it applied (the one wall-clock figure asserted, with a wide margin).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -243,7 +244,7 @@ def _garbage(rng: np.random.Generator) -> list[bytes]:
            for n in rng.integers(0, 400, size=40)]
     out += [good[:k] for k in (0, 1, 5, len(good) // 2, len(good) - 1)]  # truncated
     out += [msgpack.packb(x) for x in (
-        [1, 2, 3], None, {"v": 1, "type": "nope"}, {**d, "v": 2}, no_field,
+        [1, 2, 3], None, {"v": 2, "type": "nope"}, {**d, "v": 1}, no_field,
         {**d, "est_x_m": float("nan")}, {**d, "surplus": 1}, {**d, "seq": -1})]
     out.append(b"\x00" * (MAX_MESSAGE_BYTES + 2000))  # oversized
     return out
@@ -399,3 +400,32 @@ def test_wall_clock_delivery_over_zenoh_is_complete_and_never_early():
     assert res.late_ms.min() > -0.5  # never early (the send stamp precedes the proxy's)
     sched = res.scheduler_late_ms
     assert sched["n"] == 400 and sched["min"] >= 0.0  # the scheduler never publishes early
+
+
+# --- promises carried by data messages (virtual clock) ------------------------------------
+def test_a_carried_promise_goes_with_the_last_copy_or_alone_when_none_arrives():
+    """A data message's ``next_send_us`` reaches the receiver as the ``horizon_us`` of the
+    frame of its last copy (+ the link's minimum delay; the other copies carry -1); when no
+    copy is forwarded (lost) it goes on in a clock of its own; without a promise (-1) no
+    horizon is sent at all."""
+    base = {"delay": {"model": "constant", "value_s": 0.2}}
+    dup = LinkConfig.from_dict(base | {"duplicate": {"prob": 1.0, "extra_delay_s": 0.01}})
+    lost = LinkConfig.from_dict(base | {"loss": {"model": "bernoulli", "p": 1.0}})
+    h = Harness((dup, lost), seed=2)
+    promised = dataclasses.replace(state(0, 0), next_send_us=40_000)
+    h.send(keys.DOWN, promised)
+    frames = h.deliveries(keys.DOWN)
+    assert [f.copy for f in frames] == [0, 1]
+    assert [f.horizon_us for f in frames] == [-1, 40_000 + 200_000]
+    assert decode(frames[1].payload) == promised  # the message itself is not rewritten
+    h.send(keys.DOWN, state(1, 40_000))  # no promise: no horizon
+    assert [f.horizon_us for f in h.deliveries(keys.DOWN)[2:]] == [-1, -1]
+    assert h.clocks(keys.DOWN) == []
+    h.send(keys.UP, dataclasses.replace(ref(0, 0), next_send_us=33_333))
+    assert h.deliveries(keys.UP) == []
+    (c,) = h.clocks(keys.UP)
+    assert (c.next_send_us, c.horizon_us, c.final) == (33_333, 33_333 + 200_000, False)
+    s = h.proxy.stats()
+    assert s["uplink"]["promises_alone"] == 1 and s["downlink"]["promises_alone"] == 0
+    assert s["uplink"]["clocks"] == 0  # none was received: the promise came with the ref
+    h.close()

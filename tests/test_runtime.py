@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from common import keys
 from common.config import load_config
 from common.runtime import read_log
 from tools import runner
@@ -272,3 +274,42 @@ def test_telemetry_is_built_only_for_a_listener_and_counts_every_sample():
     assert [(k, m.seq, m.t_send_us, m.values) for k, m in got] == [
         ("srpt/r1/telemetry/vehicle/ch", 2, 2, {"a": 1.0}),
         ("srpt/r1/telemetry/vehicle/ch", 3, 3, {"a": 3.0})]
+
+
+def test_outbox_carries_the_steps_promise_in_its_last_data_message():
+    """Virtual clock: a data message waits for the end of its step and carries the promise
+    (no clock after it); an earlier one in the same step goes as it is; a step without
+    data sends a clock only when the promise moves on; the wall clock sends at once."""
+    from common.messages import Clock, SteerCommand, decode
+    from common.runtime import Outbox, RunLog
+    from common.transport import InMemoryBus
+
+    bus = InMemoryBus()
+    got = []
+    bus.transport().subscribe(keys.stream("r", keys.UP, keys.TX),
+                              lambda k, p: got.append(decode(p)))
+
+    def cmd(seq):
+        return SteerCommand(sender="operator", seq=seq, t_send_us=1000 * seq, steer_rad=0.0,
+                            speed_mps=6.0, basis_seq=-1, basis_t_us=0)
+
+    box = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None), carry_promise=True)
+    box.send(cmd(0))
+    assert got == []
+    box.end_step(0, 33_333)
+    assert got == [dataclasses.replace(cmd(0), next_send_us=33_333)]
+    box.end_step(33_333, 33_333)  # nothing sent, the promise unchanged: no clock
+    assert len(got) == 1
+    box.end_step(33_333, 66_667)  # nothing sent, the promise moved on: a clock
+    assert isinstance(got[-1], Clock) and got[-1].next_send_us == 66_667
+    box.send(cmd(1))
+    box.send(cmd(2))
+    assert got[-1] == cmd(1)  # the earlier message of the step goes without a promise
+    box.end_step(66_667, 100_000)
+    assert got[-1] == dataclasses.replace(cmd(2), next_send_us=100_000)
+    box.send(cmd(3))
+    box.flush()
+    assert got[-1] == cmd(3) and (box.sent, box.clocks) == (4, 1)
+    wall = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None))
+    wall.send(cmd(4))
+    assert got[-1] == cmd(4)
