@@ -188,7 +188,7 @@ class Outbox:
 
     def send(self, msg: Message) -> None:
         """Send ``msg`` (a data message is held to the end of the step, see the class)."""
-        if self.carry_promise and hasattr(msg, "next_send_us"):
+        if self.carry_promise and not isinstance(msg, Clock) and hasattr(msg, "next_send_us"):
             if self._held is not None:
                 self._publish(self._held)
             self._held = msg
