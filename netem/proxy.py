@@ -7,8 +7,10 @@ depend on how their callbacks interleave.
 
 * Virtual clock: a message sent at ``t_send_us`` is forwarded at once inside a
   :class:`~common.messages.Delivery` frame with ``t_deliver_us = t_send_us + delay``; a
-  sender's :class:`~common.messages.Clock` promise is forwarded with ``horizon_us =
-  next_send_us + min_delay_us`` (the conservative-synchronisation lookahead).
+  sender's promise is forwarded with ``horizon_us = next_send_us + min_delay_us`` (the
+  conservative-synchronisation lookahead): a :class:`~common.messages.Clock`'s as a
+  clock, one a data message carries in the frame of its last copy, or as a clock when
+  no copy is forwarded.
 * Wall clock: the frame is published when its delay has elapsed after arrival, by a
   scheduler thread.
 
@@ -161,6 +163,7 @@ class ProxyNode:
             rx_key = self._rx_key(direction, msg.TYPE)
             promise = getattr(msg, "next_send_us", -1)  # a promise carried (virtual clock)
             horizon = self._horizon(d, promise) if promise >= 0 else -1
+            carried = False  # the promise went out in a frame
             for copy, delay_s in enumerate(delays):
                 delay_us = max(int(round(delay_s * 1e6)), d.min_delay_us)
                 last = copy == len(delays) - 1  # the promise goes with the last copy
@@ -176,9 +179,8 @@ class ProxyNode:
                 d.seq += 1
                 due = None if self.clock == "virtual" else t_recv + delay_us
                 self._publish(rx_key, frame, due)
-                if last:
-                    horizon = -1  # delivered with the frame
-            if horizon >= 0:  # lost, dropped or not forwardable: the promise still goes on
+                carried = last and horizon >= 0
+            if horizon >= 0 and not carried:  # lost, dropped or not forwardable: send it on
                 d.promises_alone += 1
                 self._forward_promise(direction, d, t_recv, promise, False)
 
