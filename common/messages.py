@@ -1,13 +1,21 @@
-"""Typed messages and their msgpack codec (schema version 2).
+"""Typed messages and their msgpack codec (schema version 2), on msgspec.
 
-Every message is a msgpack map with ``"v"`` (schema version), ``"type"`` and the fields of
-its dataclass below; every message carries ``sender``, ``seq`` and ``t_send_us`` (the send
-time on the sender's clock, integer microseconds). The wire format is documented for
-clients in other languages in ``common/WIRE_FORMAT.md``; this module is its reference.
+Every message is a msgpack map with ``"type"`` (the message type, the msgspec tag),
+``"v"`` (schema version) and the fields of its :class:`msgspec.Struct` below; every message
+carries ``sender``, ``seq`` and ``t_send_us`` (the send time on the sender's clock, integer
+microseconds). The wire format is documented for clients in other languages in
+``common/WIRE_FORMAT.md``; this module is its reference.
 
-Decoding validates everything — size, msgpack structure, version, type, the exact set of
-fields, their types, finiteness and ranges — and raises :class:`DecodeError` with a reason;
-it never raises anything else on bad bytes. Nodes count and log rejections.
+One strict decoder checks everything: size, msgpack structure, version, type, the exact
+set of fields, their types and ranges (the ``msgspec.Meta`` constraints of the field
+annotations; a bounded float is finite), plus what msgspec does not express: repeated map
+keys and printable strings. :func:`decode` raises :class:`DecodeError` naming the field,
+and nothing else, on bad bytes. Nodes count and log rejections.
+
+msgspec does not check constraints when a Struct is constructed in Python, so
+:func:`encode` runs its output through the same decoder: whatever it returns is accepted
+by every receiver, and a message with a NaN or out-of-range field raises there, before it
+can be published.
 
 The delay proxy never rewrites a message: it wraps the original bytes in a
 :class:`Delivery` frame that adds the intended delivery time, like a network would.
@@ -15,14 +23,12 @@ The delay proxy never rewrites a message: it wraps the original bytes in a
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import threading
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, ClassVar
+import re
+from typing import Annotated, Any, ClassVar, Literal
 
-import msgpack
+import msgspec
+from msgspec import Meta
 
 SCHEMA_VERSION = 2
 MAX_MESSAGE_BYTES = 65536
@@ -39,203 +45,67 @@ _FORCE_N = 1e6
 
 
 class DecodeError(ValueError):
-    """A message was rejected; ``str(err)`` is the reason."""
+    """A message was rejected; ``str(err)`` is the reason, naming the field."""
 
 
-def _show(v) -> str:
-    """Short, always-computable view of an untrusted value for a reason text.
-
-    ``repr`` of arbitrary decoded data can be huge, can exceed the recursion limit (lists
-    nested ~1000 deep) and fails on ints of > 4300 digits, so scalars are shown cut short
-    and containers only by type.
-    """
-    if isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 10**24:
-        return f"<{v.bit_length()}-bit integer>"
-    if v is None or isinstance(v, bool | int | float | str | bytes):
-        r = repr(v)
-        return r if len(r) <= 40 else r[:37] + "..."
-    return f"<{type(v).__name__}>"
+# --- field types: the ranges as msgspec constraints ---------------------------------------
+def _float(lo: float, hi: float, doc: str = "") -> Any:
+    """A finite float in [lo, hi] (NaN fails a bound, so bounds imply finiteness)."""
+    return Annotated[float, Meta(ge=lo, le=hi, description=doc or None)]
 
 
-# --- field specifications -------------------------------------------------------------
-@dataclass(frozen=True)
-class _Float:
-    lo: float
-    hi: float
-
-    def check(self, name, v):
-        if isinstance(v, bool) or not isinstance(v, float | int):
-            raise DecodeError(f"{name}: expected a number, got {type(v).__name__}")
-        if isinstance(v, float) and not math.isfinite(v):
-            raise DecodeError(f"{name}: {v!r} is not finite")
-        # range before float(): float() of a huge Python int raises OverflowError
-        if not self.lo <= v <= self.hi:
-            raise DecodeError(f"{name}: {_show(v)} outside [{self.lo}, {self.hi}]")
-        return float(v)
+def _int(lo: int, hi: int, doc: str = "") -> Any:
+    return Annotated[int, Meta(ge=lo, le=hi, description=doc or None)]
 
 
-@dataclass(frozen=True)
-class _Int:
-    lo: int
-    hi: int
-
-    def check(self, name, v):
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise DecodeError(f"{name}: expected an integer, got {type(v).__name__}")
-        if not self.lo <= v <= self.hi:
-            raise DecodeError(f"{name}: {_show(v)} outside [{self.lo}, {self.hi}]")
-        return v
+def _str(max_len: int, doc: str = "") -> Any:
+    """At most ``max_len`` code points; printable is checked by :func:`decode`."""
+    return Annotated[str, Meta(max_length=max_len, description=doc or None)]
 
 
-@dataclass(frozen=True)
-class _Str:
-    max_len: int
-    choices: tuple[str, ...] = ()
-
-    def check(self, name, v):
-        if not isinstance(v, str):
-            raise DecodeError(f"{name}: expected a string, got {type(v).__name__}")
-        if len(v) > self.max_len:
-            raise DecodeError(f"{name}: longer than {self.max_len} characters")
-        if self.choices and v not in self.choices:
-            raise DecodeError(f"{name}: {v!r} not one of {list(self.choices)}")
-        if not v.isprintable():
-            raise DecodeError(f"{name}: contains non-printable characters")
-        return v
-
-
-@dataclass(frozen=True)
-class _Bool:
-    def check(self, name, v):
-        if not isinstance(v, bool):
-            raise DecodeError(f"{name}: expected a boolean, got {type(v).__name__}")
-        return v
+Sender = _str(64, "node name of the sender")
+Seq = _int(0, _I64, "per-sender, per-stream sequence number, from 0")
+TimeUs = _int(-_T_MAX_US, _T_MAX_US)
+Pos = _float(-_POS_M, _POS_M)
+Angle = _float(-_ANGLE_RAD, _ANGLE_RAD)
+Speed = _float(-_SPEED_MPS, _SPEED_MPS)
+SpeedCap = _float(0.0, _SPEED_MPS)
+Steer = _float(-math.pi / 2, math.pi / 2)
+Force = _float(-_FORCE_N, _FORCE_N)
+BasisSeq = _int(-1, _I64, "seq of the state message this was decided on; -1: none")
+Promise = _int(-_T_MAX_US, _T_MAX_US, "virtual clock: the sender's promise, as "
+               "Clock.next_send_us, carried by its last message of a step; -1: none")
+TelemetryKey = _str(64)
+TelemetryValue = _float(-1e12, 1e12)
 
 
-@dataclass(frozen=True)
-class _Bytes:
-    max_len: int
+# --- messages --------------------------------------------------------------------------------
+class _MessageMeta(msgspec.structs.StructMeta):
+    """Fills the construction defaults of ``__construct_defaults__`` (``v``, the promise
+    fields). On the wire every field is required, so they are not msgspec defaults, which
+    the decoder would fill in for a missing key."""
 
-    def check(self, name, v):
-        if not isinstance(v, bytes):
-            raise DecodeError(f"{name}: expected bytes, got {type(v).__name__}")
-        if len(v) > self.max_len:
-            raise DecodeError(f"{name}: longer than {self.max_len} bytes")
-        return v
+    def __call__(cls, **fields):
+        return super().__call__(**{**cls.__construct_defaults__, **fields})
 
 
-@dataclass(frozen=True)
-class _ScalarMap:
-    max_items: int
-
-    def check(self, name, v):
-        if not isinstance(v, dict):
-            raise DecodeError(f"{name}: expected a map, got {type(v).__name__}")
-        if len(v) > self.max_items:
-            raise DecodeError(f"{name}: more than {self.max_items} entries")
-        out = {}
-        for k, x in v.items():
-            if type(k) is str and type(x) is float and len(k) <= 64 and -1e12 <= x <= 1e12:
-                out[k] = x  # the common case, checked inline (NaN fails the range test)
-                if k.isprintable():
-                    continue
-            key = _MAP_KEY.check(f"{name} key", k)
-            out[key] = _MAP_VALUE.check(f"{name}[{key}]", x)
-        return out
-
-
-_MAP_KEY, _MAP_VALUE = _Str(64), _Float(-1e12, 1e12)
-
-
-def _f(spec, doc: str = ""):
-    return dataclasses.field(metadata={"spec": spec, "doc": doc})
-
-
-def _fd(default, spec, doc: str = ""):
-    """A field with a default (only last in a class: dataclass field order)."""
-    return dataclasses.field(default=default, metadata={"spec": spec, "doc": doc})
-
-
-def _promise():
-    """``next_send_us`` of the data messages: a :class:`Clock` promise carried along."""
-    return _fd(-1, TIME_US, "virtual clock: the sender's promise, as Clock.next_send_us, "
-               "carried by its last message of a step instead of a clock; -1: none")
-
-
-SENDER = _Str(64)
-SEQ = _Int(0, _I64)
-TIME_US = _Int(-_T_MAX_US, _T_MAX_US)
-POS = _Float(-_POS_M, _POS_M)
-ANGLE = _Float(-_ANGLE_RAD, _ANGLE_RAD)
-SPEED = _Float(-_SPEED_MPS, _SPEED_MPS)
-STEER = _Float(-math.pi / 2, math.pi / 2)
-FORCE = _Float(-_FORCE_N, _FORCE_N)
-
-
-# --- messages ------------------------------------------------------------------------------
-_VALIDATORS: dict[type, Callable[[dict], None]] = {}
-"""Per message class: a function that checks a dict of its field values in field order,
-normalising in place (int → float in float fields, a copy of a map) or raising the
-check's :class:`DecodeError`."""
-
-
-def _validator(cls: type) -> Callable[[dict], None]:
-    """Generate the validation function of ``cls`` from its field specs.
-
-    Each field is tested inline for the common valid case — a value the spec's ``check``
-    would return unchanged: a float (int) in range in a float (int) field (NaN and ±inf
-    fail the range test, a bool is not ``type(v) is int``), a bool in a bool field, a
-    printable string of an allowed length (and choice), bytes of an allowed length;
-    anything else goes through ``check``, which normalises or raises with the reason, so
-    the values kept and the errors raised are those of calling ``check`` on every field.
-    """
-    ns: dict[str, Any] = {}
-    lines = ["def validate(d):"]
-    for i, f in enumerate(dataclasses.fields(cls)):
-        spec = f.metadata["spec"]
-        name, label = repr(f.name), repr(f"{cls.TYPE}.{f.name}")
-        ns[f"check{i}"] = spec.check
-        if isinstance(spec, _Float | _Int):
-            ns[f"lo{i}"], ns[f"hi{i}"] = spec.lo, spec.hi
-            tname = "float" if isinstance(spec, _Float) else "int"
-            ok = f"type(v) is {tname} and lo{i} <= v <= hi{i}"
-        elif isinstance(spec, _Bool):
-            ok = "type(v) is bool"
-        elif isinstance(spec, _Str):
-            ns[f"choices{i}"] = frozenset(spec.choices)
-            ok = (f"type(v) is str and len(v) <= {spec.max_len}"
-                  + (f" and v in choices{i}" if spec.choices else "") + " and v.isprintable()")
-        elif isinstance(spec, _Bytes):
-            ok = f"type(v) is bytes and len(v) <= {spec.max_len}"
-        else:
-            ok = "False"
-        lines.append(f"    v = d[{name}]")
-        lines.append(f"    if not ({ok}):")
-        lines.append(f"        d[{name}] = check{i}({label}, v)")
-    exec("\n".join(lines), ns)  # noqa: S102 (code generated from the field specs above)
-    return ns["validate"]
-
-
-@dataclass(frozen=True)
-class Message:
-    """Fields common to every message."""
+class Message(msgspec.Struct, metaclass=_MessageMeta, frozen=True, kw_only=True,
+              tag_field="type", forbid_unknown_fields=True):
+    """Fields common to every message. Construct with keywords; ``v`` defaults to
+    :data:`SCHEMA_VERSION`."""
 
     TYPE: ClassVar[str] = ""
-    sender: str = _f(SENDER, "node name of the sender")
-    seq: int = _f(SEQ, "per-sender, per-stream sequence number, from 0")
-    t_send_us: int = _f(TIME_US, "send time on the sender's clock, µs")
-
-    def __post_init__(self):
-        cls = type(self)
-        validate = _VALIDATORS.get(cls)
-        if validate is None:
-            validate = _VALIDATORS[cls] = _validator(cls)
-        # the normalised values are kept (a frozen dataclass without slots: its __dict__)
-        validate(self.__dict__)
+    __construct_defaults__: ClassVar[dict[str, Any]] = {"v": SCHEMA_VERSION}
+    v: Literal[2]  # = SCHEMA_VERSION
+    sender: Sender
+    seq: Seq
+    t_send_us: Annotated[TimeUs, Meta(description="send time on the sender's clock, µs")]
 
 
-@dataclass(frozen=True)
-class VehicleState(Message):
+_PROMISE_DEFAULT = {"v": SCHEMA_VERSION, "next_send_us": -1}
+
+
+class VehicleState(Message, tag="state", kw_only=True):
     """Downlink, 30 Hz: the vehicle's estimated state, and the actual pose as an oracle.
 
     ``est_*`` is what the vehicle believes (EKF, or the true state in the actual-state
@@ -246,60 +116,58 @@ class VehicleState(Message):
     synchronised clocks.
     """
 
-    TYPE: ClassVar[str] = "state"
-    est_x_m: float = _f(POS)
-    est_y_m: float = _f(POS)
-    est_yaw_rad: float = _f(ANGLE)
-    est_speed_mps: float = _f(SPEED)
-    est_beta_rad: float = _f(_Float(-math.pi, math.pi))
-    est_yaw_rate_radps: float = _f(_Float(-100.0, 100.0))
-    est_fy_front_n: float = _f(FORCE)
-    est_fy_rear_n: float = _f(FORCE)
-    est_steer_rad: float = _f(STEER)
-    oracle_x_m: float = _f(POS, "SIMULATION ORACLE: actual CG position x")
-    oracle_y_m: float = _f(POS, "SIMULATION ORACLE: actual CG position y")
-    oracle_yaw_rad: float = _f(ANGLE, "SIMULATION ORACLE: actual heading")
-    oracle_speed_mps: float = _f(SPEED, "SIMULATION ORACLE: actual speed")
-    echo_seq: int = _f(_Int(-1, _I64), "seq of the newest applied uplink message, -1: none")
-    echo_t_send_us: int = _f(TIME_US, "that message's t_send_us (0 if none)")
-    echo_hold_us: int = _f(_Int(0, _T_MAX_US), "time from its arrival to this send, µs")
-    safe_stop: bool = _f(_Bool(), "the vehicle is in (or coming to) a safe stop")
-    next_send_us: int = _promise()
+    __construct_defaults__: ClassVar[dict[str, Any]] = _PROMISE_DEFAULT
+    est_x_m: Pos
+    est_y_m: Pos
+    est_yaw_rad: Angle
+    est_speed_mps: Speed
+    est_beta_rad: _float(-math.pi, math.pi)
+    est_yaw_rate_radps: _float(-100.0, 100.0)
+    est_fy_front_n: Force
+    est_fy_rear_n: Force
+    est_steer_rad: Steer
+    oracle_x_m: _float(-_POS_M, _POS_M, "SIMULATION ORACLE: actual CG position x")
+    oracle_y_m: _float(-_POS_M, _POS_M, "SIMULATION ORACLE: actual CG position y")
+    oracle_yaw_rad: _float(-_ANGLE_RAD, _ANGLE_RAD, "SIMULATION ORACLE: actual heading")
+    oracle_speed_mps: _float(-_SPEED_MPS, _SPEED_MPS, "SIMULATION ORACLE: actual speed")
+    echo_seq: _int(-1, _I64, "seq of the newest applied uplink message, -1: none")
+    echo_t_send_us: _int(-_T_MAX_US, _T_MAX_US, "that message's t_send_us (0 if none)")
+    echo_hold_us: _int(0, _T_MAX_US, "time from its arrival to this send, µs")
+    safe_stop: Annotated[bool, Meta(description="the vehicle is in (or coming to) a safe "
+                                                "stop")]
+    next_send_us: Promise
 
 
-@dataclass(frozen=True)
-class ReferencePose(Message):
+class ReferencePose(Message, tag="ref", kw_only=True):
     """Uplink, SRPT: a reference pose for the vehicle (SPEC §7).
 
     ``frame = "global"``: (x, y, yaw) in the track frame, the paper's option.
     ``frame = "relative"``: the pose relative to the vehicle's pose at ``basis_t_us``.
     """
 
-    TYPE: ClassVar[str] = "ref"
-    frame: str = _f(_Str(16, ("global", "relative")))
-    x_m: float = _f(POS)
-    y_m: float = _f(POS)
-    yaw_rad: float = _f(ANGLE)
-    speed_mps: float = _f(_Float(0.0, _SPEED_MPS), "speed cap V_Ref")
-    basis_seq: int = _f(_Int(-1, _I64), "seq of the state message this was decided on")
-    basis_t_us: int = _f(TIME_US, "t_send_us of that state message")
-    next_send_us: int = _promise()
+    __construct_defaults__: ClassVar[dict[str, Any]] = _PROMISE_DEFAULT
+    frame: Literal["global", "relative"]
+    x_m: Pos
+    y_m: Pos
+    yaw_rad: Angle
+    speed_mps: Annotated[SpeedCap, Meta(description="speed cap V_Ref")]
+    basis_seq: BasisSeq
+    basis_t_us: _int(-_T_MAX_US, _T_MAX_US, "t_send_us of that state message")
+    next_send_us: Promise
 
 
-@dataclass(frozen=True)
-class SteerCommand(Message):
+class SteerCommand(Message, tag="steer", kw_only=True):
     """Uplink, conventional teleoperation: a steer angle and the speed to hold (SPEC §8)."""
 
-    TYPE: ClassVar[str] = "steer"
-    steer_rad: float = _f(STEER)
-    speed_mps: float = _f(_Float(0.0, _SPEED_MPS), "speed set-point V_Ref")
-    basis_seq: int = _f(_Int(-1, _I64))
-    basis_t_us: int = _f(TIME_US)
-    next_send_us: int = _promise()
+    __construct_defaults__: ClassVar[dict[str, Any]] = _PROMISE_DEFAULT
+    steer_rad: Steer
+    speed_mps: Annotated[SpeedCap, Meta(description="speed set-point V_Ref")]
+    basis_seq: BasisSeq
+    basis_t_us: TimeUs
+    next_send_us: Promise
 
 
-@dataclass(frozen=True)
-class Clock(Message):
+class Clock(Message, tag="clock", kw_only=True):
     """Progress promise for conservative synchronisation (virtual clock).
 
     From a node: it will send nothing more on this stream with ``t_send_us <
@@ -310,122 +178,98 @@ class Clock(Message):
     clock when no copy is forwarded). ``final``: the stream has ended.
     """
 
-    TYPE: ClassVar[str] = "clock"
-    next_send_us: int = _f(TIME_US)
-    horizon_us: int = _f(TIME_US, "set by the proxy; -1 from the origin")
-    final: bool = _f(_Bool())
+    next_send_us: TimeUs
+    horizon_us: _int(-_T_MAX_US, _T_MAX_US, "set by the proxy; -1 from the origin")
+    final: bool
 
 
-@dataclass(frozen=True)
-class Telemetry(Message):
+class Telemetry(Message, tag="telemetry", kw_only=True):
     """Side channel for visualisation and recording: named scalars of one channel."""
 
-    TYPE: ClassVar[str] = "telemetry"
-    channel: str = _f(_Str(64))
-    values: dict = _f(_ScalarMap(256))
+    channel: _str(64)
+    values: Annotated[dict[TelemetryKey, TelemetryValue], Meta(max_length=256)]
 
 
-@dataclass(frozen=True)
-class Event(Message):
+class Event(Message, tag="event", kw_only=True):
     """Something a person should see in a log: watchdog, rejection, fallback, end."""
 
-    TYPE: ClassVar[str] = "event"
-    kind: str = _f(_Str(32, ("safe_stop", "resume", "rejected", "fallback", "peer_lost",
-                             "peer_back", "end", "info")))
-    text: str = _f(_Str(512))
+    kind: Literal["safe_stop", "resume", "rejected", "fallback", "peer_lost", "peer_back",
+                  "end", "info"]
+    text: _str(512)
 
 
-@dataclass(frozen=True)
-class Delivery(Message):
+class Delivery(Message, tag="delivery", kw_only=True):
     """Proxy frame: an original message's bytes with its intended delivery time.
 
     ``sender``/``seq``/``t_send_us`` are the proxy's own (seq counts forwarded frames per
     direction, t_send_us is the forwarding time on the proxy's clock).
     """
 
-    TYPE: ClassVar[str] = "delivery"
-    t_deliver_us: int = _f(TIME_US, "intended delivery: the sender's t_send_us + delay "
-                           "(virtual clock), or the proxy's arrival + delay (wall clock)")
-    delay_us: int = _f(_Int(0, _T_MAX_US), "delay the proxy applied")
-    copy: int = _f(_Int(0, 16), "0 original, 1.. duplicates")
-    payload: bytes = _f(_Bytes(MAX_MESSAGE_BYTES), "the original encoded message")
-    horizon_us: int = _fd(-1, TIME_US, "virtual clock: as Clock.horizon_us, for the promise "
-                          "the wrapped message carried (on its last copy); -1: none")
+    __construct_defaults__: ClassVar[dict[str, Any]] = {"v": SCHEMA_VERSION,
+                                                        "horizon_us": -1}
+    t_deliver_us: _int(-_T_MAX_US, _T_MAX_US, "intended delivery: the sender's t_send_us + "
+                       "delay (virtual clock), or the proxy's arrival + delay (wall clock)")
+    delay_us: _int(0, _T_MAX_US, "delay the proxy applied")
+    copy: _int(0, 16, "0 original, 1.. duplicates")
+    payload: Annotated[bytes, Meta(max_length=MAX_MESSAGE_BYTES,
+                                   description="the original encoded message")]
+    horizon_us: _int(-_T_MAX_US, _T_MAX_US, "virtual clock: as Clock.horizon_us, for the "
+                     "promise the wrapped message carried (on its last copy); -1: none")
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls
-    for cls in (VehicleState, ReferencePose, SteerCommand, Clock, Telemetry, Event, Delivery)
-}
-_FIELDS = {t: {f.name: f for f in dataclasses.fields(c)} for t, c in MESSAGE_TYPES.items()}
-for _cls in MESSAGE_TYPES.values():
-    _VALIDATORS.setdefault(_cls, _validator(_cls))
-_HAS_MAP = frozenset(c for c in MESSAGE_TYPES.values()
-                     if any(isinstance(f.metadata["spec"], _ScalarMap)
-                            for f in dataclasses.fields(c)))
-"""Message types with a map field (a nested map may repeat a key: strict decoding)."""
+MESSAGE_TYPES: dict[str, type[Message]] = {}
+for _cls in (VehicleState, ReferencePose, SteerCommand, Clock, Telemetry, Event, Delivery):
+    _cls.TYPE = _cls.__struct_config__.tag
+    MESSAGE_TYPES[_cls.TYPE] = _cls
+
+_ENTRIES = {cls: len(cls.__struct_fields__) + 1 for cls in MESSAGE_TYPES.values()}
+"""Map entries of a message of each type on the wire: its fields and the tag."""
+_PRINTABLE = {cls: tuple(n for n in ("sender", "channel", "text") if n in cls.__struct_fields__)
+              for cls in MESSAGE_TYPES.values()}
+"""The free-text fields of each type, which must be printable (choices are, by listing)."""
 
 
-_PACKERS = threading.local()
+# --- the codec -------------------------------------------------------------------------------
+def _enc_hook(obj):
+    """numpy's float64 (a float subclass) is a float; anything else msgspec cannot encode
+    is an error (numpy's float32 and int64 among them, as bools are not numbers)."""
+    if isinstance(obj, float):
+        return float(obj)
+    raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
-def _packer() -> msgpack.Packer:
-    """This thread's packer (a Packer is not thread-safe; making one costs as much as
-    packing a small message)."""
-    try:
-        return _PACKERS.packer
-    except AttributeError:
-        _PACKERS.packer = msgpack.Packer(use_bin_type=True)
-        return _PACKERS.packer
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+_DECODER = msgspec.msgpack.Decoder(
+    VehicleState | ReferencePose | SteerCommand | Clock | Telemetry | Event | Delivery)
+_FIELDS_RAW = msgspec.msgpack.Decoder(dict[str, msgspec.Raw])
 
 
 def encode(msg: Message) -> bytes:
-    """msgpack bytes of ``msg`` (a validated dataclass, so always decodable).
+    """msgpack bytes of ``msg``, checked by :func:`decode`, so every receiver accepts them.
 
-    Raises :class:`DecodeError` if the bytes would exceed the size limit (only a telemetry
-    map of long non-ASCII keys can), since no receiver would accept them.
+    Raises :class:`DecodeError` naming the field if ``msg`` holds a value no receiver would
+    accept (NaN, out of range, wrong type) or the bytes exceed the size limit.
     """
-    mtype = msg.TYPE
-    fields = _FIELDS[mtype]
-    values = msg.__dict__
-    exact = type(msg) is MESSAGE_TYPES[mtype]
-    if exact and len(values) == len(fields):
-        # a message's __dict__ holds its fields in field order (set so by __init__ and by
-        # decode), which is the order on the wire
-        d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": mtype, **values}
-    else:
-        d = {"v": SCHEMA_VERSION, "type": mtype}
-        for name in fields:
-            d[name] = getattr(msg, name)
-    data = _packer().pack(d)
-    if len(data) > _LIMITS[mtype]:
-        raise DecodeError(f"{mtype}: {len(data)} bytes encoded exceed the limit of "
-                          f"{_size_limit(mtype)}")
-    if exact and type(msg) not in _HAS_MAP:  # decode(data) gives an equal message
-        _remember(data, msg)
+    try:
+        data = _ENCODER.encode(msg)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise DecodeError(_unencodable(msg, exc)) from None
+    decode(data)
     return data
 
 
-def _size_limit(mtype: str) -> int:
-    return MAX_MESSAGE_BYTES + FRAME_BYTES if mtype == "delivery" else MAX_MESSAGE_BYTES
+def _unencodable(msg: Message, exc: Exception) -> str:
+    """The reason ``msg`` cannot be encoded, naming the first field that cannot."""
+    for name in msg.__struct_fields__:
+        value = getattr(msg, name)
+        try:
+            _ENCODER.encode(value)
+        except (TypeError, ValueError, OverflowError) as err:
+            return f"{msg.TYPE}.{name}: {_show(value)}: {err}"
+    return f"{msg.TYPE}: {exc}"
 
 
-_LIMITS = {t: _size_limit(t) for t in MESSAGE_TYPES}
-
-
-def _unique_map(pairs: list[tuple[Any, Any]]) -> dict:
-    """A decoded msgpack map; a repeated key is an error (msgpack allows it, and decoders
-    disagree on which copy wins, so two receivers could read different messages)."""
-    d = dict(pairs)
-    if len(d) != len(pairs):
-        raise DecodeError("a map repeats a key")
-    return d
-
-
-_UNPACK_LIMITS = dict(raw=False, strict_map_key=True, use_list=True, max_str_len=4096,
-                      max_bin_len=MAX_MESSAGE_BYTES, max_array_len=1024, max_map_len=512,
-                      max_ext_len=0)
-def _map_len(data: bytes) -> int:
+def _map_len(data) -> int:
     """Entries of the msgpack map at the start of ``data`` (-1: not a map header)."""
     b = data[0]
     if 0x80 <= b <= 0x8F:
@@ -437,129 +281,112 @@ def _map_len(data: bytes) -> int:
     return -1
 
 
-def _unpack_fast(data: bytes) -> dict | None:
-    """The top-level map of ``data`` if msgpack reads one without error and it repeats no
-    key, else None.
-
-    Without ``object_pairs_hook`` (a Python call per map) msgpack silently keeps the last
-    copy of a repeated key; the map header's entry count tells whether the top-level map
-    had one. A nested map may still hide one: :func:`decode` trusts this result only for a
-    message whose fields all hold scalars, and only when it is valid.
-    """
-    try:
-        d = msgpack.unpackb(data, **_UNPACK_LIMITS)
-    except Exception:  # noqa: BLE001 (the strict unpacking reports it)
-        return None
-    if type(d) is not dict or len(d) != _map_len(data):
-        return None
-    return d
-
-
-def _unpack_strict(data: bytes):
-    try:
-        return msgpack.unpackb(data, object_pairs_hook=_unique_map, **_UNPACK_LIMITS)
-    except DecodeError:
-        raise
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
-            TypeError, OverflowError) as exc:
-        detail = "nested too deeply" if isinstance(exc, msgpack.StackError) else str(exc)[:80]
-        raise DecodeError(
-            f"not a valid msgpack message: {exc.__class__.__name__}: {detail}"
-        ) from None
-
-
 def decode(data: bytes | bytearray | memoryview) -> Message:
     """The message in ``data``; :class:`DecodeError` with a reason if it is not valid."""
-    if type(data) is bytes:
-        nbytes = len(data)
-    else:
-        if not isinstance(data, bytes | bytearray | memoryview):
-            raise DecodeError(f"payload must be bytes, got {type(data).__name__}")
+    try:
         nbytes = memoryview(data).nbytes  # len() of a memoryview counts items, not bytes
+    except TypeError:
+        raise DecodeError(f"payload must be bytes, got {type(data).__name__}") from None
     if nbytes > MAX_MESSAGE_BYTES + FRAME_BYTES:
         raise DecodeError(f"message of {nbytes} bytes exceeds the limit")
-    if type(data) is not bytes:
-        data = bytes(data)
-    # Fast: unpack without the per-map hook; a valid message with scalar fields only is
-    # then exactly what the strict unpacking gives. Anything else (invalid, or a map in a
-    # field) is decoded again the strict way, which gives the result or the reason.
-    msg = _MEMO.get(data)
-    if msg is not None:  # the same bytes decoded a moment ago (by the proxy, in-process)
-        return msg
-    d = _unpack_fast(data) if nbytes else None
-    if d is not None:
-        try:
-            msg = _message(d, nbytes)
-        except DecodeError:
-            pass
-        else:
-            cls = type(msg)
-            if cls not in _HAS_MAP:
-                if cls is not Delivery:  # a frame is decoded once; what it wraps twice
-                    _remember(data, msg)
-                return msg
-    return _message(_unpack_strict(data), nbytes)
-
-
-_MEMO: dict[bytes, Message] = {}
-"""The last few messages encoded or decoded, by their bytes: decoding is a pure function
-of the bytes, a message without a map field is immutable, and a validated message decodes
-from its encoding to an equal one, so equal bytes may share one. In one process (the
-in-memory bus) the proxy decodes the very bytes a node just encoded, and a node the
-frames and clocks the proxy just encoded; across processes the memo only misses."""
-_MEMO_SIZE = 32
-
-
-def _remember(data: bytes, msg: Message) -> None:
-    memo = _MEMO
-    memo[data] = msg
-    if len(memo) > _MEMO_SIZE:
-        try:  # another thread may be evicting too
-            del memo[next(iter(memo))]
-        except (KeyError, RuntimeError, StopIteration):
-            pass
-
-
-def _message(d, nbytes: int) -> Message:
-    """The message of an unpacked top-level object ``d`` (consumed)."""
-    if not isinstance(d, dict):
-        raise DecodeError(f"top level must be a map, got {type(d).__name__}")
-    version = d.pop("v", None)
-    if type(version) is not int or version != SCHEMA_VERSION:  # True == 1 == 1.0 in Python
-        raise DecodeError(
-            f"schema version {_show(version)} not supported (want {SCHEMA_VERSION})"
-        )
-    mtype = d.pop("type", None)
-    if not isinstance(mtype, str) or mtype not in MESSAGE_TYPES:
-        raise DecodeError(f"unknown message type {_show(mtype)}")
-    if nbytes > _LIMITS[mtype]:  # else the proxy could not wrap it in a delivery
-        raise DecodeError(f"{mtype}: message of {nbytes} bytes exceeds the limit of "
-                          f"{_size_limit(mtype)}")
-    fields = _FIELDS[mtype]
-    if d.keys() != fields.keys():
-        missing = [n for n in fields if n not in d]
-        if missing:
-            raise DecodeError(f"{mtype}: missing fields {missing}")
-        extra = [k for k in d if k not in fields]
-        raise DecodeError(f"{mtype}: unknown fields {[str(k)[:32] for k in extra]}")
-    cls = MESSAGE_TYPES[mtype]
     try:
-        # what the dataclass's __init__ and __post_init__ do, without their per-field
-        # calls: check the values in field order, then take them in field order
-        _VALIDATORS[cls](d)
-        msg = object.__new__(cls)
-        object.__setattr__(msg, "__dict__", {n: d[n] for n in fields})
-        return msg
-    except DecodeError:
-        raise
-    except (TypeError, ValueError) as exc:  # defensive: construction must not leak others
-        raise DecodeError(f"{mtype}: {exc}") from None
+        msg = _DECODER.decode(data)
+    except msgspec.DecodeError as exc:  # ValidationError included
+        raise DecodeError(_reason(data, exc)) from None
+    except RecursionError:  # msgspec skips an unknown value recursively
+        raise DecodeError("not a valid msgpack message: nested too deeply") from None
+    cls = type(msg)
+    if nbytes > MAX_MESSAGE_BYTES and cls is not Delivery:  # else no frame could wrap it
+        raise DecodeError(f"{msg.TYPE}: message of {nbytes} bytes exceeds the limit of "
+                          f"{MAX_MESSAGE_BYTES}")
+    # msgspec keeps the last copy of a repeated key; every field is required and none
+    # unknown, so more entries than fields means a repeat (decoders disagree on which copy
+    # wins, so two receivers could read different messages)
+    if _map_len(data) != _ENTRIES[cls]:
+        raise DecodeError(f"{msg.TYPE}: a map repeats a key")
+    for name in _PRINTABLE[cls]:
+        if not getattr(msg, name).isprintable():
+            raise DecodeError(f"{msg.TYPE}.{name}: contains non-printable characters")
+    if cls is Telemetry:
+        _check_values(msg, data)
+    return msg
+
+
+def _check_values(msg: Telemetry, data) -> None:
+    """Telemetry's map field: printable keys, none repeated."""
+    for key in msg.values:
+        if not key.isprintable():
+            raise DecodeError("telemetry.values key: contains non-printable characters")
+    if _map_len(memoryview(_FIELDS_RAW.decode(data)["values"])) != len(msg.values):
+        raise DecodeError("telemetry.values: a map repeats a key")
+
+
+# --- reasons ---------------------------------------------------------------------------------
+_ERROR = re.compile(r"(?P<what>.*?)(?: - at (?P<key>`key` in )?`(?P<path>\$[^`]*)`)?", re.S)
+
+
+def _show(v) -> str:
+    """Short, always-computable view of an untrusted value for a reason text.
+
+    ``repr`` of arbitrary decoded data can be huge and fails on ints of > 4300 digits, so
+    scalars are shown cut short and containers only by type.
+    """
+    if isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 10**24:
+        return f"<{v.bit_length()}-bit integer>"
+    if v is None or isinstance(v, bool | int | float | str | bytes):
+        r = repr(v)
+        return r if len(r) <= 40 else r[:37] + "..."
+    return f"<{type(v).__name__}>"
+
+
+def _reason(data, exc: msgspec.DecodeError) -> str:
+    """The reason text for bytes the decoder rejected, in the order of WIRE_FORMAT.md §3:
+    msgpack, version, type, then the field msgspec names."""
+    text = str(exc)
+    if not isinstance(exc, msgspec.ValidationError):
+        return f"not a valid msgpack message: {text[:120]}"
+    try:  # what the bytes say, read without a schema
+        head = msgspec.msgpack.decode(data)
+    except msgspec.DecodeError as err:
+        return f"not a valid msgpack message: {str(err)[:120]}"
+    except TypeError:  # a map key msgpack allows but Python cannot hash (an array)
+        return f"a map key is not a string: {text[:120]}"
+    except RecursionError:
+        return f"nested too deeply: {text[:120]}"
+    if not isinstance(head, dict):
+        return f"top level must be a map, got {type(head).__name__}"
+    version = head.get("v")
+    if type(version) is not int or version != SCHEMA_VERSION:  # True == 1 == 1.0 in Python
+        return f"schema version {_show(version)} not supported (want {SCHEMA_VERSION})"
+    mtype = head.get("type")
+    if not isinstance(mtype, str) or mtype not in MESSAGE_TYPES:
+        return f"unknown message type {_show(mtype)}"
+    m = _ERROR.fullmatch(text)
+    what, path = m["what"], m["path"]
+    if path is None:
+        missing = re.fullmatch(r"Object missing required field `(.*)`", what, re.S)
+        if missing:
+            return f"{mtype}: missing fields [{missing[1]!r}]"
+        unknown = re.fullmatch(r"Object contains unknown field `(.*)`", what, re.S)
+        if unknown:
+            return f"{mtype}: unknown fields [{unknown[1][:32]!r}]"
+        return f"{mtype}: {what[:120]}"
+    field = path[2:] if path.startswith("$.") else path[1:]
+    if m["key"]:
+        return f"{mtype}{'.' if field else ''}{field} key: {what[:120]}"
+    return f"{mtype}.{field}: {what[:120]}"
 
 
 def field_table() -> list[tuple[str, str, str, str]]:
-    """(type, field, spec, doc) rows for the wire-format document."""
+    """(type, field, constraints, doc) rows for the wire-format document."""
+    import msgspec.inspect as mi  # noqa: PLC0415 (only for documentation tools)
+
     rows = []
-    for mtype, fields in _FIELDS.items():
-        for name, f in fields.items():
-            rows.append((mtype, name, repr(f.metadata["spec"]), f.metadata["doc"]))
+    for mtype, cls in MESSAGE_TYPES.items():
+        for f in mi.type_info(cls).fields:
+            t, doc = f.type, ""
+            if isinstance(t, mi.Metadata):
+                doc = (t.extra_json_schema or {}).get("description", "")
+                t = t.type
+            rows.append((mtype, f.name, repr(t), doc))
     return rows

@@ -27,7 +27,6 @@ operator dies.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 import weakref
@@ -37,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
+import msgspec
 
 from common import keys
 from common.messages import (
@@ -201,7 +201,7 @@ class Outbox:
         held, self._held = self._held, None
         if held is not None:
             self.promised_us = promise_us
-            self._publish(dataclasses.replace(held, next_send_us=promise_us))
+            self._publish(msgspec.structs.replace(held, next_send_us=promise_us))
         elif promise_us != self.promised_us:  # a null message only when it says more
             self.clock(t_us, promise_us)
 

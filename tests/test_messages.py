@@ -1,18 +1,21 @@
 """Tests of common.messages: round trips, rejection of every kind of bad input, sizes, docs.
 
-Strategies are built from each field's spec (``dataclasses.fields(cls)[i].metadata["spec"]``),
-so a new message type or field is covered without touching this file; a new *kind* of spec
-fails ``test_every_spec_kind_has_a_strategy`` until the helpers below learn it.
+The wire bytes are read back with the ``msgpack`` package, an independent reader, so the
+format WIRE_FORMAT.md documents is the contract, not what msgspec happens to write.
+Strategies are built from each field's msgspec constraints (``msgspec.inspect``), so a new
+message type or field is covered without touching this file; a new *kind* of field type
+fails ``test_every_field_kind_has_a_strategy`` until the helpers below learn it.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import re
 from pathlib import Path
 
 import msgpack
+import msgspec
+import msgspec.inspect as mi
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -33,12 +36,6 @@ from common.messages import (
     SteerCommand,
     Telemetry,
     VehicleState,
-    _Bool,
-    _Bytes,
-    _Float,
-    _Int,
-    _ScalarMap,
-    _Str,
     decode,
     encode,
     field_table,
@@ -48,16 +45,24 @@ TYPES = list(MESSAGE_TYPES.values())
 FAST = settings(max_examples=40, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 WIRE_FORMAT = Path(messages_mod.__file__).parent / "WIRE_FORMAT.md"
+COMMON = ("v", "sender", "seq", "t_send_us")
+replace = msgspec.structs.replace
+
+
+def names(cls: type[Message]) -> list[str]:
+    """The fields of ``cls`` on the wire after ``type`` and ``v``, in order."""
+    return [n for n in cls.__struct_fields__ if n != "v"]
 
 
 def spec(cls: type[Message], name: str):
-    return next(f for f in dataclasses.fields(cls) if f.name == name).metadata["spec"]
+    """The msgspec type of a field (constraints included; Metadata only adds a doc)."""
+    t = next(f.type for f in mi.type_info(cls).fields if f.name == name)
+    return t.type if isinstance(t, mi.Metadata) else t
 
 
-FIELD_CASES = [pytest.param(cls, f.name, id=f"{cls.TYPE}.{f.name}")
-               for cls in TYPES for f in dataclasses.fields(cls)]
-FLOAT_CASES = [p for p in FIELD_CASES if isinstance(spec(*p.values), _Float)]
-STR_CASES = [p for p in FIELD_CASES if isinstance(spec(*p.values), _Str)]
+FIELD_CASES = [pytest.param(cls, n, id=f"{cls.TYPE}.{n}") for cls in TYPES for n in names(cls)]
+FLOAT_CASES = [p for p in FIELD_CASES if isinstance(spec(*p.values), mi.FloatType)]
+STR_CASES = [p for p in FIELD_CASES if isinstance(spec(*p.values), mi.StrType)]
 TYPE_CASES = [pytest.param(cls, id=cls.TYPE) for cls in TYPES]
 
 
@@ -92,8 +97,8 @@ EXAMPLES: dict[str, Message] = {
                          t_deliver_us=120_236_514, delay_us=203_181, copy=0,
                          payload=encode(STATE), horizon_us=120_170_000),
 }
-# Encoded sizes of EXAMPLES, bytes (measured, msgpack 1.1): state 419, ref 173, steer 134,
-# clock 89, telemetry 145, event 126, delivery 537 (= 419 payload + 118 frame).
+# Encoded sizes of EXAMPLES, bytes: state 419, ref 173, steer 134, clock 89, telemetry 145,
+# event 126, delivery 537 (= 419 payload + 118 frame).
 # The largest VehicleState with an ASCII sender (node names are key chunks [A-Za-z0-9_.-],
 # common/keys.py) and every int at 9 bytes is 507; the codec itself allows any printable
 # 64-character sender, and 64 four-byte characters make it 700.
@@ -103,8 +108,7 @@ EXAMPLE_SIZES = {"state": 419, "ref": 173, "steer": 134, "clock": 89, "telemetry
 
 def wire(m: Message) -> dict:
     """The msgpack map of ``m`` as WIRE_FORMAT.md describes it (to edit before packing)."""
-    return {"v": SCHEMA_VERSION, "type": m.TYPE,
-            **{f.name: getattr(m, f.name) for f in dataclasses.fields(m)}}
+    return {"type": m.TYPE, "v": SCHEMA_VERSION, **{n: getattr(m, n) for n in names(type(m))}}
 
 
 def pack(obj) -> bytes:
@@ -127,88 +131,67 @@ def splice(d: dict, key: str, raw: bytes) -> bytes:
     return packed.replace(token, raw)
 
 
-# --- strategies from the specs -------------------------------------------------------------
+# --- strategies from the field types --------------------------------------------------------
 
 PRINTABLE = st.characters(exclude_categories=("Cc", "Cf", "Cs", "Co", "Cn", "Zl", "Zp", "Zs"))
 PRINTABLE = st.one_of(PRINTABLE, st.just(" ")).filter(str.isprintable)
+KINDS = (mi.FloatType, mi.IntType, mi.StrType, mi.LiteralType, mi.BoolType, mi.BytesType,
+         mi.DictType)
 
 
 def strategy(s, *, map_size: int = 12, bytes_size: int = 300):
-    """Valid values of spec ``s`` (maps and byte strings kept short; the limits themselves
-    are tested by example in ``test_values_at_the_limits_round_trip``)."""
+    """Valid values of field type ``s`` (maps and byte strings kept short; the limits
+    themselves are tested by example in ``test_values_at_the_limits_round_trip``)."""
     match s:
-        case _Float(lo=lo, hi=hi):
+        case mi.FloatType(ge=lo, le=hi):
             return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
-        case _Int(lo=lo, hi=hi):
+        case mi.IntType(ge=lo, le=hi):
             return st.integers(lo, hi)
-        case _Str(choices=choices) if choices:
-            return st.sampled_from(choices)
-        case _Str(max_len=n):
+        case mi.LiteralType(values=values):
+            return st.sampled_from(values)
+        case mi.StrType(max_length=n):
             return st.text(PRINTABLE, max_size=n)
-        case _Bool():
+        case mi.BoolType():
             return st.booleans()
-        case _Bytes(max_len=n):
+        case mi.BytesType(max_length=n):
             return st.binary(max_size=min(n, bytes_size))
-        case _ScalarMap(max_items=n):
-            return st.dictionaries(st.text(PRINTABLE, max_size=64),
-                                   st.floats(-1e12, 1e12, allow_nan=False),
-                                   max_size=min(n, map_size))
-    raise TypeError(f"no strategy for spec {s!r}")
+        case mi.DictType(key_type=k, value_type=v, max_length=n):
+            return st.dictionaries(strategy(k), strategy(v), max_size=min(n, map_size))
+    raise TypeError(f"no strategy for field type {s!r}")
 
 
 def messages(cls: type[Message]):
-    return st.builds(cls, **{f.name: strategy(f.metadata["spec"])
-                             for f in dataclasses.fields(cls)})
+    return st.builds(cls, **{n: strategy(spec(cls, n)) for n in names(cls)})
 
 
 ANY_MESSAGE = st.one_of([messages(cls) for cls in TYPES])
 
 
-def test_every_spec_kind_has_a_strategy():
-    kinds = {type(f.metadata["spec"]) for cls in TYPES for f in dataclasses.fields(cls)}
-    assert kinds == {_Float, _Int, _Str, _Bool, _Bytes, _ScalarMap}
+def test_every_field_kind_has_a_strategy():
+    kinds = {type(spec(cls, n)) for cls in TYPES for n in names(cls)}
+    assert kinds == set(KINDS)
     for cls in TYPES:
-        for f in dataclasses.fields(cls):
-            strategy(f.metadata["spec"])
+        assert spec(cls, "v") == mi.LiteralType(values=(SCHEMA_VERSION,))
+        for n in names(cls):
+            strategy(spec(cls, n))
 
 
 def test_field_table_lists_every_field_once():
     rows = field_table()
     assert [(t, n) for t, n, _, _ in rows] == [
-        (cls.TYPE, f.name) for cls in TYPES for f in dataclasses.fields(cls)]
-    assert all(f.metadata["spec"] is not None for cls in TYPES for f in dataclasses.fields(cls))
+        (cls.TYPE, n) for cls in TYPES for n in cls.__struct_fields__]
+    assert dict(((t, n), doc) for t, n, _, doc in rows)[("state", "oracle_x_m")] == (
+        "SIMULATION ORACLE: actual CG position x")
 
 
-_REMEMBER = messages_mod._remember
-
-
-@pytest.fixture(autouse=True)
-def _decoder_without_memo(monkeypatch):
-    """Every decode in this module runs the decoder: the memo, which answers
-    decode(encode(m)) with m itself, is off (tested on its own below)."""
-    monkeypatch.setattr(messages_mod, "_remember", lambda data, msg: None)
-    monkeypatch.setattr(messages_mod, "_MEMO", {})
-
-
-def test_the_memo_answers_the_bytes_just_encoded_with_the_message_itself(monkeypatch):
-    """In one process the receiver decodes what was just encoded: an equal message, the very
-    object, without decoding; a message with a map field is never remembered (mutable), nor
-    bytes that were not encoded or decoded before."""
-    monkeypatch.setattr(messages_mod, "_remember", _REMEMBER)
-    for t, m in EXAMPLES.items():
-        raw = encode(m)
-        if t == "telemetry":
-            assert decode(raw) == m and decode(raw) is not m
-        else:
-            assert decode(raw) is m
-    state = EXAMPLES["state"]
-    other = dataclasses.replace(state, seq=state.seq + 1)
-    raw = pack(wire(other))  # the same bytes encode() would give, made by hand
-    assert raw not in messages_mod._MEMO
-    assert decode(raw) == other
-    for i in range(2 * messages_mod._MEMO_SIZE):  # bounded
-        encode(dataclasses.replace(state, seq=i))
-    assert len(messages_mod._MEMO) <= messages_mod._MEMO_SIZE + 1
+def test_messages_are_frozen_and_take_defaults_only_in_python():
+    with pytest.raises(AttributeError):
+        STATE.seq = 1
+    steer = EXAMPLES["steer"]
+    assert steer.v == SCHEMA_VERSION and steer.next_send_us == -1
+    assert EXAMPLES["delivery"].horizon_us == 120_170_000
+    with pytest.raises(TypeError):
+        VehicleState(sender="vehicle")  # the other fields have no default
 
 
 # --- round trips ---------------------------------------------------------------------------
@@ -223,9 +206,10 @@ def test_round_trip(cls, data):
     back = decode(raw)
     assert back == m and type(back) is cls
     assert encode(back) == raw  # canonical: same message, same bytes
-    for f in dataclasses.fields(cls):  # decoded values have the declared Python types
-        if isinstance(f.metadata["spec"], _Float):
-            assert type(getattr(back, f.name)) is float
+    assert msgpack.unpackb(raw) == wire(m)  # the documented map, read independently
+    for n in names(cls):  # decoded values have the declared Python types
+        if isinstance(spec(cls, n), mi.FloatType):
+            assert type(getattr(back, n)) is float
 
 
 @FAST
@@ -238,7 +222,7 @@ def test_delivery_of_an_encoded_message_round_trips_twice(inner, seq, delay_us):
     assert outer == frame
     assert decode(outer.payload) == inner
     # and a frame in a frame (a proxy behind a proxy) unwraps twice
-    frame2 = dataclasses.replace(frame, seq=0, payload=encode(frame))
+    frame2 = replace(frame, seq=0, payload=encode(frame))
     assert decode(decode(decode(encode(frame2)).payload).payload) == inner
 
 
@@ -248,25 +232,35 @@ def test_examples_round_trip_from_bytes_bytearray_and_memoryview(cls):
     raw = encode(m)
     assert decode(raw) == decode(bytearray(raw)) == decode(memoryview(raw)) == m
     assert raw == pack(wire(m))  # the layout WIRE_FORMAT.md describes, key order included
-    assert list(msgpack.unpackb(raw))[:2] == ["v", "type"]
+    assert list(msgpack.unpackb(raw))[:2] == ["type", "v"]
+
+
+@pytest.mark.parametrize("cls", TYPE_CASES)
+def test_any_key_order_decodes(cls):
+    """Key order does not matter (WIRE_FORMAT.md §2): schema-2 senders that wrote ``v``
+    first, or the fields in reverse, are read the same."""
+    d = wire(EXAMPLES[cls.TYPE])
+    v_first = {"v": d.pop("v"), **d}
+    assert decode(pack(v_first)) == EXAMPLES[cls.TYPE]
+    assert decode(pack(dict(reversed(list(v_first.items()))))) == EXAMPLES[cls.TYPE]
 
 
 def at_limits(s) -> list:
     match s:
-        case _Float(lo=lo, hi=hi):
+        case mi.FloatType(ge=lo, le=hi):
             return [lo, hi, -0.0, 5e-324]
-        case _Int(lo=lo, hi=hi):
+        case mi.IntType(ge=lo, le=hi):
             return [lo, hi]
-        case _Str(choices=choices) if choices:
-            return list(choices)
-        case _Str(max_len=n):
+        case mi.LiteralType(values=values):
+            return list(values)
+        case mi.StrType(max_length=n):
             # the limit counts characters (code points): 4-byte UTF-8 ones fit as well
             return ["", "x" * n, "\U0001f697" * n, "é ü ß 日本"[:n]]
-        case _Bool():
+        case mi.BoolType():
             return [False, True]
-        case _Bytes(max_len=n):
+        case mi.BytesType(max_length=n):
             return [b"", bytes(range(256)) * (n // 256)]
-        case _ScalarMap(max_items=n):
+        case mi.DictType(max_length=n):
             return [{}, {f"{i:064d}": (-1e12 if i % 2 else 1e12) for i in range(n)}]
     raise TypeError(s)
 
@@ -274,20 +268,21 @@ def at_limits(s) -> list:
 @pytest.mark.parametrize(("cls", "name"), FIELD_CASES)
 def test_values_at_the_limits_round_trip(cls, name):
     for value in at_limits(spec(cls, name)):
-        m = dataclasses.replace(EXAMPLES[cls.TYPE], **{name: value})
+        m = replace(EXAMPLES[cls.TYPE], **{name: value})
         assert decode(encode(m)) == m
 
 
 def test_ints_are_accepted_for_float_fields_and_become_floats():
-    m = dataclasses.replace(STATE, est_x_m=152, est_speed_mps=-3)
-    assert type(m.est_x_m) is float and m.est_x_m == 152.0
-    assert b"\xa7est_x_m\xcb" in encode(m)  # float64 on the wire, never int
     d = wire(STATE) | {"est_x_m": 152, "oracle_speed_mps": 2**3}  # ints from another client
     back = decode(pack(d))
     assert type(back.est_x_m) is float and back.est_x_m == 152.0
     assert type(back.oracle_speed_mps) is float
     t = decode(pack(wire(EXAMPLES["telemetry"]) | {"values": {"n": 3}}))
     assert t.values == {"n": 3.0} and type(t.values["n"]) is float
+    # a Python int in a float field is sent as a msgpack int, which receivers read as float
+    m = replace(STATE, est_x_m=152, est_speed_mps=-3)
+    back = decode(encode(m))
+    assert back == m and type(back.est_x_m) is float
 
 
 def test_float32_on_the_wire_is_accepted_as_a_number():
@@ -296,22 +291,22 @@ def test_float32_on_the_wire_is_accepted_as_a_number():
     assert back.est_x_m == pytest.approx(STATE.est_x_m, rel=1e-7)  # float32 has 24-bit mantissa
 
 
-def test_numpy_float64_is_a_float_but_other_numpy_scalars_are_rejected():
-    m = dataclasses.replace(STATE, est_x_m=np.float64(1.5))
-    assert type(m.est_x_m) is float and decode(encode(m)) == m
-    with pytest.raises(DecodeError, match="state.est_x_m: expected a number, got float32"):
-        dataclasses.replace(STATE, est_x_m=np.float32(1.5))
-    with pytest.raises(DecodeError, match="state.seq: expected an integer, got int64"):
-        dataclasses.replace(STATE, seq=np.int64(3))
+def test_numpy_float64_is_a_float_but_other_numpy_scalars_are_refused():
+    m = replace(STATE, est_x_m=np.float64(1.5))
+    assert encode(m) == encode(replace(STATE, est_x_m=1.5))
+    assert type(decode(encode(m)).est_x_m) is float
+    with pytest.raises(DecodeError, match=r"^state\.est_x_m: np\.float32\(1\.5\)|^state\.est_x_m"):
+        encode(replace(STATE, est_x_m=np.float32(1.5)))
+    with pytest.raises(DecodeError, match=r"^state\.seq: "):
+        encode(replace(STATE, seq=np.int64(3)))
 
 
-def test_telemetry_keeps_its_own_copy_of_values():
+def test_values_changed_after_construction_are_checked_when_encoded():
     values = {"a": 1.0}
-    t = dataclasses.replace(EXAMPLES["telemetry"], values=values)
+    t = replace(EXAMPLES["telemetry"], values=values)
     values["a"] = math.nan
-    values[1] = 2.0
-    assert t.values == {"a": 1.0}
-    assert decode(encode(t)) == t
+    with pytest.raises(DecodeError, match=r"^telemetry\.values\[\.\.\.\]: "):
+        encode(t)
 
 
 # --- sizes ---------------------------------------------------------------------------------
@@ -323,11 +318,11 @@ def test_encoded_sizes():
     assert sizes["delivery"] == sizes["state"] + 118
     big_ints = dict(seq=2**63 - 1, t_send_us=-(2**62), echo_seq=2**63 - 1,
                     echo_t_send_us=-(2**62), echo_hold_us=2**62, next_send_us=2**62)
-    assert len(encode(dataclasses.replace(STATE, sender="x" * 64, **big_ints))) == 507
-    assert len(encode(dataclasses.replace(STATE, sender="\U0001f697" * 64, **big_ints))) == 700
-    frame = dataclasses.replace(EXAMPLES["delivery"], sender="x" * 64, seq=2**63 - 1,
-                                t_send_us=2**62, t_deliver_us=2**62, delay_us=2**62, copy=16,
-                                payload=bytes(MAX_MESSAGE_BYTES), horizon_us=2**62)
+    assert len(encode(replace(STATE, sender="x" * 64, **big_ints))) == 507
+    assert len(encode(replace(STATE, sender="\U0001f697" * 64, **big_ints))) == 700
+    frame = replace(EXAMPLES["delivery"], sender="x" * 64, seq=2**63 - 1,
+                    t_send_us=2**62, t_deliver_us=2**62, delay_us=2**62, copy=16,
+                    payload=bytes(MAX_MESSAGE_BYTES), horizon_us=2**62)
     assert len(encode(frame)) == MAX_MESSAGE_BYTES + 202 <= MAX_MESSAGE_BYTES + FRAME_BYTES
 
 
@@ -338,7 +333,7 @@ NODE_NAME = st.text(st.sampled_from("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQ
 @FAST
 @given(m=messages(VehicleState), sender=NODE_NAME)
 def test_every_vehicle_state_from_a_named_node_is_under_512_bytes(m, sender):
-    assert len(encode(dataclasses.replace(m, sender=sender))) < 512
+    assert len(encode(replace(m, sender=sender))) < 512
 
 
 # --- rejection: damaged and foreign bytes --------------------------------------------------
@@ -362,7 +357,7 @@ def test_truncated_random_message_is_rejected(m, data):
 @pytest.mark.parametrize("cls", TYPE_CASES)
 def test_trailing_bytes_are_rejected(cls):
     raw = encode(EXAMPLES[cls.TYPE])
-    assert "ExtraData" in rejected(raw + b"\xc0")
+    assert "trailing characters" in rejected(raw + b"\xc0")
     rejected(raw + raw)
 
 
@@ -421,14 +416,14 @@ def test_msgpack_junk_is_rejected(junk):
 @FAST
 @given(m=ANY_MESSAGE, data=st.data(), junk=JUNK)
 def test_junk_in_a_field_is_rejected_or_is_a_valid_value(m, data, junk):
-    name = data.draw(st.sampled_from([f.name for f in dataclasses.fields(m)]))
+    name = data.draw(st.sampled_from(names(type(m))))
     try:
         back = decode(pack(wire(m) | {name: junk}))
     except DecodeError as err:
         assert str(err).startswith(f"{m.TYPE}.{name}"), (junk, err)
         return
     assert getattr(back, name) == junk  # e.g. an int that happens to be in range
-    assert back == dataclasses.replace(m, **{name: junk})
+    assert back == replace(m, **{name: junk})
 
 
 @pytest.mark.parametrize("obj", [
@@ -452,8 +447,11 @@ def test_decode_of_a_non_buffer_is_rejected(obj):
 
 
 def test_ext_types_are_rejected():
-    assert "max_ext_len" in rejected(pack(msgpack.Timestamp(1)))
-    assert "state.seq" in rejected(pack(wire(STATE) | {"seq": msgpack.ExtType(1, b"")}))
+    assert rejected(pack(msgpack.Timestamp(1))) == "top level must be a map, got datetime"
+    assert rejected(pack(wire(STATE) | {"seq": msgpack.ExtType(1, b"")})) == (
+        "state.seq: Expected `int`, got `ext`")
+    assert rejected(pack(wire(STATE) | {"v": msgpack.ExtType(1, b"")})).startswith(
+        "schema version")
 
 
 # --- rejection: header, fields -------------------------------------------------------------
@@ -485,7 +483,12 @@ def test_missing_type_is_rejected():
 
 def test_a_message_of_another_type_with_these_fields_is_rejected():
     reason = rejected(pack(wire(STATE) | {"type": "clock"}))
-    assert reason == "clock: missing fields ['horizon_us', 'final']"
+    assert reason == "clock: unknown fields ['est_x_m']"  # the first field it reads
+    d = wire(EXAMPLES["clock"])
+    assert rejected(pack(d | {"type": "state"})) == "state: unknown fields ['horizon_us']"
+    d = wire(EXAMPLES["clock"])
+    del d["horizon_us"], d["final"]
+    assert rejected(pack(d | {"type": "state"})) == "state: missing fields ['est_x_m']"
 
 
 @pytest.mark.parametrize(("cls", "name"), FIELD_CASES)
@@ -500,7 +503,8 @@ def test_unknown_extra_field_is_rejected_and_named(cls):
     d = wire(EXAMPLES[cls.TYPE])
     assert "unknown fields ['priority']" in rejected(pack(d | {"priority": 1}))
     assert "unknown fields ['TYPE']" in rejected(pack(d | {"TYPE": cls.TYPE}))
-    assert "unknown fields [\"b'seq'\"]" in rejected(pack(d | {b"seq": 1}))  # bin, not str key
+    assert rejected(pack(d | {b"seq": 1})) == (  # bin, not str key
+        f"{cls.TYPE} key: Expected `str`, got `bytes`")
 
 
 def repeat_key(d: dict, key: str, value) -> bytes:
@@ -518,6 +522,14 @@ def test_repeated_keys_are_rejected(key):
     assert "repeats a key" in rejected(repeat_key(d, key, d[key]))  # even with the same value
 
 
+@pytest.mark.parametrize("key", ["v", "seq", "next_send_us"])
+def test_a_missing_key_is_not_made_up_for_by_a_repeated_one(key):
+    d = wire(STATE)
+    del d[key]
+    reason = rejected(repeat_key(d, "sender", d["sender"]))  # as many entries as fields
+    assert reason.startswith("schema version None" if key == "v" else "state: missing fields")
+
+
 def test_repeated_key_in_telemetry_values_is_rejected():
     d = wire(EXAMPLES["telemetry"])
     values = repeat_key({"a": 1.0}, "a", 2.0)
@@ -528,17 +540,17 @@ def wrong_types(s) -> list:
     """Values of the wrong msgpack type for spec ``s``."""
     common = [None, [], [1.0], {}, {"a": 1.0}]
     match s:
-        case _Float():
+        case mi.FloatType():
             return common + ["1.0", True, False, b"1"]  # bools are not numbers
-        case _Int():
+        case mi.IntType():
             return common + [1.0, 0.5, True, False, "1"]
-        case _Bool():
+        case mi.BoolType():
             return common + [0, 1, 1.0, "true"]
-        case _Str():
+        case mi.StrType() | mi.LiteralType():
             return common + [1, 1.5, True, b"global"]  # bin is not str
-        case _Bytes():
+        case mi.BytesType():
             return common + ["abc", 1, True]
-        case _ScalarMap():
+        case mi.DictType():
             return [None, [], [1.0], ["a", 1.0], "x", 1, 1.0, True]
     raise TypeError(s)
 
@@ -546,19 +558,19 @@ def wrong_types(s) -> list:
 def out_of_range(s) -> list:
     """Values of the right type just outside spec ``s``."""
     match s:
-        case _Float(lo=lo, hi=hi):
+        case mi.FloatType(ge=lo, le=hi):
             return [math.nextafter(lo, -math.inf), math.nextafter(hi, math.inf)]
-        case _Int(lo=lo, hi=hi):
+        case mi.IntType(ge=lo, le=hi):
             return [lo - 1, hi + 1]
-        case _Str(max_len=n, choices=choices) if choices:
-            return ["x" * (n + 1), "", choices[0].upper(), choices[0] + " "]
-        case _Str(max_len=n):
+        case mi.LiteralType(values=choices):
+            return ["x" * 40, "", choices[0].upper(), choices[0] + " "]
+        case mi.StrType(max_length=n):
             return ["x" * (n + 1), "\U0001f697" * (n + 1)]
-        case _Bool():
+        case mi.BoolType():
             return []
-        case _Bytes(max_len=n):
+        case mi.BytesType(max_length=n):
             return [bytes(n + 1)]
-        case _ScalarMap(max_items=n):
+        case mi.DictType(max_length=n):
             return [{f"k{i}": 0.0 for i in range(n + 1)}, {"k": 1.0000000000000002e12},
                     {"k": -1.0000000000000002e12}, {"x" * 65: 0.0}, {"": math.nan},
                     {"k": math.inf}, {"k": True}, {"k": "1"}, {"k": None}, {"k": {"a": 1.0}}]
@@ -578,10 +590,7 @@ def test_value_just_outside_each_bound_is_rejected_and_named(cls, name):
     d = wire(EXAMPLES[cls.TYPE])
     for bad in out_of_range(spec(cls, name)):
         reason = rejected(pack(d | {name: bad}))
-        if isinstance(bad, bytes):  # the payload limit is enforced by the unpacker itself
-            assert "max_bin_len" in reason
-        else:
-            assert reason.startswith(f"{cls.TYPE}.{name}"), (str(bad)[:40], reason)
+        assert reason.startswith(f"{cls.TYPE}.{name}"), (str(bad)[:40], reason)
 
 
 @pytest.mark.parametrize(("cls", "name"), FLOAT_CASES)
@@ -590,14 +599,15 @@ def test_nan_and_infinities_in_each_float_field_are_rejected(cls, name):
     for bad in (math.nan, math.inf, -math.inf):
         for single in (False, True):  # float64 and float32 encodings
             raw = msgpack.packb(d | {name: bad}, use_bin_type=True, use_single_float=single)
-            assert rejected(raw) == f"{cls.TYPE}.{name}: {bad!r} is not finite"
+            # a bounded float is finite: NaN and ±inf fail a bound (msgspec's wording)
+            assert rejected(raw).startswith(f"{cls.TYPE}.{name}: Expected `float` "), bad
 
 
 def test_reason_for_nan_in_est_x_m_names_the_field():
     reason = rejected(pack(wire(STATE) | {"est_x_m": math.nan}))
-    assert reason == "state.est_x_m: nan is not finite"
+    assert reason == "state.est_x_m: Expected `float` >= -10000000.0"
     reason = rejected(pack(wire(STATE) | {"est_speed_mps": 150.5}))
-    assert reason == "state.est_speed_mps: 150.5 outside [-150.0, 150.0]"
+    assert reason == "state.est_speed_mps: Expected `float` <= 150.0"
 
 
 @pytest.mark.parametrize(("cls", "name"), STR_CASES)
@@ -608,21 +618,21 @@ def test_non_printable_characters_are_rejected(cls, name):
         assert rejected(pack(d | {name: bad})).startswith(f"{cls.TYPE}.{name}")
     # a lone surrogate (CESU-8 bytes) is not UTF-8 at all
     raw = splice(d, name, b"\xa3\xed\xa0\x80")
-    assert "UnicodeDecodeError" in rejected(raw)
+    assert rejected(raw) == "not a valid msgpack message: Invalid UTF-8 encoded string"
 
 
 def test_bad_telemetry_keys_are_rejected():
     d = wire(EXAMPLES["telemetry"])
-    for key in (1, -1, 1.5, True, None):  # msgpack-level: only str (and bin) keys at all
-        assert "not allowed for map key" in rejected(pack(d | {"values": {key: 1.0}}))
-    assert rejected(pack(d | {"values": {b"a": 1.0}})) == (
-        "telemetry.values key: expected a string, got bytes")
+    for key, kind in ((1, "int"), (-1, "int"), (1.5, "float"), (True, "bool"), (None, "None"),
+                      (b"a", "bytes")):
+        assert rejected(pack(d | {"values": {key: 1.0}})) == (
+            f"telemetry.values key: Expected `str`, got `{kind}`")
     assert rejected(pack(d | {"values": {"a\nb": 1.0}})) == (
         "telemetry.values key: contains non-printable characters")
     assert rejected(pack(d | {"values": {"k" * 65: 1.0}})) == (
-        "telemetry.values key: longer than 64 characters")
+        "telemetry.values key: Expected `str` of length <= 64")
     assert rejected(pack(d | {"values": {"vx": math.nan}})) == (
-        "telemetry.values[vx]: nan is not finite")
+        "telemetry.values[...]: Expected `float` >= -1000000000000.0")
 
 
 # --- rejection: size and depth limits ------------------------------------------------------
@@ -638,11 +648,12 @@ def test_oversized_buffers_are_rejected_before_parsing():
 
 def test_payload_over_max_message_bytes_is_rejected():
     d = wire(EXAMPLES["delivery"])
-    assert "max_bin_len" in rejected(pack(d | {"payload": bytes(MAX_MESSAGE_BYTES + 1)}))
+    reason = "delivery.payload: Expected `bytes` of length <= 65536"
+    assert rejected(pack(d | {"payload": bytes(MAX_MESSAGE_BYTES + 1)})) == reason
     assert decode(pack(d | {"payload": bytes(MAX_MESSAGE_BYTES)})).payload == bytes(
         MAX_MESSAGE_BYTES)
-    with pytest.raises(DecodeError, match="delivery.payload: longer than 65536 bytes"):
-        dataclasses.replace(EXAMPLES["delivery"], payload=bytes(MAX_MESSAGE_BYTES + 1))
+    with pytest.raises(DecodeError, match=re.escape(reason)):
+        encode(replace(EXAMPLES["delivery"], payload=bytes(MAX_MESSAGE_BYTES + 1)))
 
 
 def test_no_message_but_a_delivery_may_exceed_max_message_bytes():
@@ -651,23 +662,25 @@ def test_no_message_but_a_delivery_may_exceed_max_message_bytes():
     # that is not a delivery, which the proxy could otherwise not wrap (payload limit)
     fat = Telemetry(sender="vehicle", seq=0, t_send_us=0, channel="c",
                     values={f"{i:03d}" + "\U0001f697" * 61: 1e12 for i in range(256)})
-    with pytest.raises(DecodeError, match="telemetry: 66118 bytes encoded exceed the limit"):
+    reason = "telemetry: message of 66118 bytes exceeds the limit of 65536"
+    with pytest.raises(DecodeError, match=reason):
         encode(fat)
-    assert rejected(pack(wire(fat))) == (
-        "telemetry: message of 66118 bytes exceeds the limit of 65536")
-    ascii_max = dataclasses.replace(fat, values={f"{i:064d}": 1e12 for i in range(256)})
+    assert rejected(pack(wire(fat))) == reason
+    ascii_max = replace(fat, values={f"{i:064d}": 1e12 for i in range(256)})
     assert len(encode(ascii_max)) == 19_270 and decode(encode(ascii_max)) == ascii_max
 
 
-def test_strings_maps_and_arrays_over_the_unpacker_limits_are_rejected():
+def test_long_strings_maps_and_arrays_are_rejected():
     d = wire(EXAMPLES["event"])
-    assert rejected(pack(d | {"text": "x" * 513})) == "event.text: longer than 512 characters"
-    assert "max_str_len" in rejected(pack(d | {"text": "x" * 4097}))
+    too_long = "event.text: Expected `str` of length <= 512"
+    assert rejected(pack(d | {"text": "x" * 513})) == too_long
+    assert rejected(pack(d | {"text": "x" * 4097})) == too_long
     t = wire(EXAMPLES["telemetry"])
-    assert rejected(pack(t | {"values": {f"k{i}": 0.0 for i in range(257)}})) == (
-        "telemetry.values: more than 256 entries")
-    assert "max_map_len" in rejected(pack(t | {"values": {f"k{i}": 0.0 for i in range(513)}}))
-    assert "max_array_len" in rejected(pack(d | {"text": [0] * 1025}))
+    too_many = "telemetry.values: Expected `object` of length <= 256"
+    assert rejected(pack(t | {"values": {f"k{i}": 0.0 for i in range(257)}})) == too_many
+    assert rejected(pack(t | {"values": {f"k{i}": 0.0 for i in range(513)}})) == too_many
+    assert rejected(pack(d | {"text": [0] * 1025})) == "event.text: Expected `str`, got `array`"
+    assert "unknown fields" in rejected(pack(d | {"extra": [0] * 5000}))
 
 
 def nested(depth: int, kind: str) -> bytes:
@@ -696,32 +709,79 @@ def test_reasons_stay_short_for_huge_values():
     assert len(reason) < 100
 
 
-# --- construction in Python validates the same way -----------------------------------------
+# --- a message built in Python is checked when it is encoded ---------------------------
 
 
 @pytest.mark.parametrize(("cls", "name"), FIELD_CASES)
-def test_constructing_with_bad_values_raises_decode_error(cls, name):
+def test_encoding_a_message_with_bad_values_raises_decode_error(cls, name):
+    """msgspec does not check constraints at construction; encode() refuses what a receiver
+    would reject, naming the field, so no node can publish it."""
     s = spec(cls, name)
     bad_values = wrong_types(s) + out_of_range(s)
-    if isinstance(s, _Float | _Int):
-        bad_values += [10**5000, -(10**400)]  # once OverflowError / ValueError, not DecodeError
-    if isinstance(s, _Float):
-        bad_values += [math.nan, math.inf, -math.inf]
-    if isinstance(s, _Str):
+    if isinstance(s, mi.FloatType | mi.IntType):
+        bad_values += [10**5000, -(10**400)]  # beyond msgpack's 64-bit integers
+    if isinstance(s, mi.FloatType):
+        bad_values += [math.nan, math.inf, -math.inf, np.float32(0.5)]
+    if isinstance(s, mi.StrType):
         bad_values += ["\ud800", "a\x00"]
-    if isinstance(s, _Bytes):
-        bad_values += [bytearray(b"ab"), memoryview(b"ab")]
-    if isinstance(s, _ScalarMap):
+    if isinstance(s, mi.DictType):
         bad_values += [{1: 1.0}, {b"a": 1.0}, {None: 1.0}, {("a",): 1.0}]
     for bad in bad_values:
+        m = replace(EXAMPLES[cls.TYPE], **{name: bad})
         with pytest.raises(DecodeError) as info:
-            dataclasses.replace(EXAMPLES[cls.TYPE], **{name: bad})
+            encode(m)
         assert str(info.value).startswith(f"{cls.TYPE}.{name}"), (str(bad)[:40], info.value)
 
 
-def test_constructing_vehicle_state_with_nan_names_the_field():
-    with pytest.raises(DecodeError, match=r"^state\.est_x_m: nan is not finite$"):
-        dataclasses.replace(STATE, est_x_m=math.nan)
+def test_encoding_vehicle_state_with_nan_names_the_field():
+    with pytest.raises(DecodeError, match=r"^state\.est_x_m: Expected `float` >= "):
+        encode(replace(STATE, est_x_m=math.nan))
+
+
+def test_a_buffer_of_another_kind_is_encoded_as_bytes():
+    m = replace(EXAMPLES["delivery"], payload=bytearray(b"ab"))
+    assert decode(encode(m)).payload == b"ab"
+
+
+# --- only DecodeError escapes decode -------------------------------------------------------
+
+
+def header(n: int) -> bytes:
+    return msgpack.Packer().pack_map_header(n)
+
+
+FIELD_NAMES = sorted({n for cls in TYPES for n in cls.__struct_fields__} | {"type"})
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(entries=st.lists(st.tuples(st.sampled_from(FIELD_NAMES) | JUNK, JUNK), max_size=25),
+       mtype=st.sampled_from(sorted(MESSAGE_TYPES)), extra=st.binary(max_size=40),
+       count=st.integers(0, 30))
+def test_decode_fuzz_only_decode_error_escapes(entries, mtype, extra, count):
+    """Maps of known and junk keys with junk values, a wrong entry count, trailing bytes:
+    decode returns a valid message or raises DecodeError, never anything else."""
+    body = b"".join(pack(k) + pack(v) for k, v in entries)
+    for raw in (header(len(entries) + 2) + pack("type") + pack(mtype) + pack("v") + pack(2)
+                + body,
+                header(count) + pack("type") + pack(mtype) + body + extra,
+                header(len(entries)) + body):
+        try:
+            back = decode(raw)
+        except DecodeError:
+            continue
+        assert decode(encode(back)) == back
+
+
+@pytest.mark.parametrize("raw", [
+    b"", b"\xc1", b"\x80", b"\x81\xa1v\x02", pack({"v": 2, "type": "clock"}),
+    # repeated keys, top level (fixmap, map16) and with trailing bytes
+    b"\x83\xa1v\x02\xa1v\x02\xa4type\xa5clock",
+    b"\xde\x00\x03\xa1v\x02\xa1v\x02\xa4type\xa5clock",
+    b"\x83\xa1v\x02\xa1v\x02\xa4type\xa5clock\x00",
+], ids=repr)
+def test_edge_cases_are_rejected(raw):
+    rejected(raw)
 
 
 # --- WIRE_FORMAT.md stays in step with the code --------------------------------------------
@@ -733,88 +793,19 @@ def test_wire_format_example_hex_decodes_to_the_documented_message():
     assert block, "WIRE_FORMAT.md has no ```hex block"
     raw = bytes.fromhex("".join(block.group(1).split()))
     assert raw == encode(STATE) and decode(raw) == STATE
+    assert msgpack.unpackb(raw) == wire(STATE)
+    example = re.search(r"```json\n(.*?)```", doc, re.S)
+    assert example and msgpack.unpackb(raw) == __import__("json").loads(example.group(1))
 
 
 def test_wire_format_documents_every_field_of_every_type():
     doc = WIRE_FORMAT.read_text(encoding="utf-8")
     assert f"MAX_MESSAGE_BYTES = {MAX_MESSAGE_BYTES}" in doc.replace("`", "")
+    assert f"schema version {SCHEMA_VERSION}" in doc
     sections = re.split(r"^### ", doc, flags=re.M)
     for cls in TYPES:
         section = next((s for s in sections if s.startswith(f"`{cls.TYPE}`")), None)
         assert section is not None, f"no section for {cls.TYPE}"
-        own = [f.name for f in dataclasses.fields(cls)
-               if f.name not in {g.name for g in dataclasses.fields(Message)}]
-        for name in own:
-            assert f"| `{name}` |" in section, f"{cls.TYPE}.{name} not in its table"
-
-
-# --- the fast decoder against the strict reference ---------------------------------------
-def reference_decode(data: bytes):
-    """The decoder as first written: strict unpacking (a Python hook per map) and every
-    field's check called in field order. Returns the message or the reason text."""
-    try:
-        if len(data) > messages_mod.MAX_MESSAGE_BYTES + messages_mod.FRAME_BYTES:
-            raise DecodeError(f"message of {len(data)} bytes exceeds the limit")
-        d = messages_mod._unpack_strict(data)
-        if not isinstance(d, dict):
-            raise DecodeError(f"top level must be a map, got {type(d).__name__}")
-        version, mtype = d.pop("v", None), d.pop("type", None)
-        if type(version) is not int or version != 2:
-            raise DecodeError(f"schema version {messages_mod._show(version)} not supported "
-                              "(want 2)")
-        if not isinstance(mtype, str) or mtype not in MESSAGE_TYPES:
-            raise DecodeError(f"unknown message type {messages_mod._show(mtype)}")
-        limit = messages_mod._size_limit(mtype)
-        if len(data) > limit:
-            raise DecodeError(f"{mtype}: message of {len(data)} bytes exceeds the limit of "
-                              f"{limit}")
-        cls = MESSAGE_TYPES[mtype]
-        names = [f.name for f in dataclasses.fields(cls)]
-        missing = [n for n in names if n not in d]
-        if missing:
-            raise DecodeError(f"{mtype}: missing fields {missing}")
-        extra = [k for k in d if k not in names]
-        if extra:
-            raise DecodeError(f"{mtype}: unknown fields {[str(k)[:32] for k in extra]}")
-        for f in dataclasses.fields(cls):
-            d[f.name] = f.metadata["spec"].check(f"{mtype}.{f.name}", d[f.name])
-        return {n: d[n] for n in names}, cls
-    except DecodeError as err:
-        return str(err)
-
-
-def same_as_reference(data: bytes) -> None:
-    want = reference_decode(data)
-    try:
-        got = decode(data)
-    except DecodeError as err:
-        assert str(err) == want
-        return
-    fields, cls = want
-    assert type(got) is cls and vars(got) == fields
-    assert list(vars(got)) == list(fields)  # field order, so encode(got) is canonical
-
-
-@FAST
-@given(m=ANY_MESSAGE, edits=edit_list(0))
-def test_decode_agrees_with_the_reference_on_damaged_bytes(m, edits):
-    same_as_reference(damaged(encode(m), edits))
-
-
-@FAST
-@given(m=ANY_MESSAGE, data=st.data(), junk=JUNK)
-def test_decode_agrees_with_the_reference_on_junk_in_a_field(m, data, junk):
-    name = data.draw(st.sampled_from([f.name for f in dataclasses.fields(m)]))
-    same_as_reference(pack(wire(m) | {name: junk}))
-    same_as_reference(pack(junk))
-
-
-@pytest.mark.parametrize("raw", [
-    b"", b"\xc1", b"\x80", b"\x81\xa1v\x02", pack({"v": 2, "type": "clock"}),
-    # repeated keys, top level (fixmap, map16) and with trailing bytes
-    b"\x83\xa1v\x02\xa1v\x02\xa4type\xa5clock",
-    b"\xde\x00\x03\xa1v\x02\xa1v\x02\xa4type\xa5clock",
-    b"\x83\xa1v\x02\xa1v\x02\xa4type\xa5clock\x00",
-], ids=repr)
-def test_decode_agrees_with_the_reference_on_edge_cases(raw):
-    same_as_reference(raw)
+        for name in names(cls):
+            if name not in COMMON:
+                assert f"| `{name}` |" in section, f"{cls.TYPE}.{name} not in its table"

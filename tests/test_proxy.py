@@ -8,11 +8,11 @@ the delay it applied (the one wall-clock figure asserted, with a wide margin).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -412,7 +412,7 @@ def test_a_carried_promise_goes_with_the_last_copy_or_alone_when_none_arrives():
     dup = LinkConfig.from_dict(base | {"duplicate": {"prob": 1.0, "extra_delay_s": 0.01}})
     lost = LinkConfig.from_dict(base | {"loss": {"model": "bernoulli", "p": 1.0}})
     h = Harness((dup, lost), seed=2)
-    promised = dataclasses.replace(state(0, 0), next_send_us=40_000)
+    promised = msgspec.structs.replace(state(0, 0), next_send_us=40_000)
     h.send(keys.DOWN, promised)
     frames = h.deliveries(keys.DOWN)
     assert [f.copy for f in frames] == [0, 1]
@@ -421,7 +421,7 @@ def test_a_carried_promise_goes_with_the_last_copy_or_alone_when_none_arrives():
     h.send(keys.DOWN, state(1, 40_000))  # no promise: no horizon
     assert [f.horizon_us for f in h.deliveries(keys.DOWN)[2:]] == [-1, -1]
     assert h.clocks(keys.DOWN) == []
-    h.send(keys.UP, dataclasses.replace(ref(0, 0), next_send_us=33_333))
+    h.send(keys.UP, msgspec.structs.replace(ref(0, 0), next_send_us=33_333))
     assert h.deliveries(keys.UP) == []
     (c,) = h.clocks(keys.UP)
     assert (c.next_send_us, c.horizon_us, c.final) == (33_333, 33_333 + 200_000, False)

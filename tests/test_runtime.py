@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import re
 import time
 from pathlib import Path
 
+import msgspec
 import pytest
 
 from common import keys
@@ -297,7 +297,7 @@ def test_outbox_carries_the_steps_promise_in_its_last_data_message():
     box.send(cmd(0))
     assert got == []
     box.end_step(0, 33_333)
-    assert got == [dataclasses.replace(cmd(0), next_send_us=33_333)]
+    assert got == [msgspec.structs.replace(cmd(0), next_send_us=33_333)]
     box.end_step(33_333, 33_333)  # nothing sent, the promise unchanged: no clock
     assert len(got) == 1
     box.end_step(33_333, 66_667)  # nothing sent, the promise moved on: a clock
@@ -306,7 +306,7 @@ def test_outbox_carries_the_steps_promise_in_its_last_data_message():
     box.send(cmd(2))
     assert got[-1] == cmd(1)  # the earlier message of the step goes without a promise
     box.end_step(66_667, 100_000)
-    assert got[-1] == dataclasses.replace(cmd(2), next_send_us=100_000)
+    assert got[-1] == msgspec.structs.replace(cmd(2), next_send_us=100_000)
     box.send(cmd(3))
     box.flush()
     assert got[-1] == cmd(3) and (box.sent, box.clocks) == (4, 1)
