@@ -289,6 +289,8 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
         raise DecodeError(f"payload must be bytes, got {type(data).__name__}") from None
     if nbytes > MAX_MESSAGE_BYTES + FRAME_BYTES:
         raise DecodeError(f"message of {nbytes} bytes exceeds the limit")
+    if type(data) is not bytes:
+        data = bytes(data)  # the raw bytes of any buffer (a view of floats indexes floats)
     try:
         msg = _DECODER.decode(data)
     except msgspec.DecodeError as exc:  # ValidationError included

@@ -644,6 +644,9 @@ def test_oversized_buffers_are_rejected_before_parsing():
     # len() of a memoryview counts items: 8-byte items must not slip past the limit
     big = memoryview(np.zeros(MAX_MESSAGE_BYTES // 8 + 200, dtype=np.float64))
     assert "exceeds the limit" in rejected(big)
+    raw = encode(EXAMPLES["clock"])  # and a view of other items reads the same bytes
+    view = memoryview(np.frombuffer(raw + bytes(-len(raw) % 8), dtype=np.float64))
+    assert "trailing characters" in rejected(view)
 
 
 def test_payload_over_max_message_bytes_is_rejected():
