@@ -80,7 +80,7 @@ TelemetryValue = _float(-1e12, 1e12)
 
 
 # --- messages --------------------------------------------------------------------------------
-class _MessageMeta(msgspec.structs.StructMeta):
+class _MessageMeta(msgspec.StructMeta):
     """Fills the construction defaults of ``__construct_defaults__`` (``v``, the promise
     fields). On the wire every field is required, so they are not msgspec defaults, which
     the decoder would fill in for a missing key."""
