@@ -1,24 +1,15 @@
-"""Node runtime: streams, inboxes, the two clocks and conservative synchronisation.
+"""Node runtime: streams, inboxes, the node base and the run loops.
 
 A *node* (vehicle, operator) is a schedule of ticks; at each tick it receives the
 deliveries due and may send messages. The delay proxy is not a ticking node: it reacts
 to each message (``netem/proxy.py``).
 
-Time is integer microseconds. Two clocks (DESIGN.md principle 4):
-
-* **virtual** — simulated time, as fast as the CPU allows, deterministic. A node may run
-  its tick at t only when every delivery due before t is known: each sender promises
-  after each tick to send nothing before ``next_send_us`` — in the ``next_send_us`` of
-  the last data message it sent in that tick, or else in a
-  :class:`~common.messages.Clock` message when the promise has moved on; the proxy
-  forwards the promise as ``horizon_us = next_send_us + the link's minimum delay`` (in
-  the frame of the message's last copy, or in a clock if no copy arrives); a receiver at
-  tick t needs ``horizon ≥ t`` on every input and
-  then processes every delivery with ``t_deliver_us < t`` (strictly: a delivery due at
-  t is processed at the next tick, which is what makes a zero-delay link deadlock-free).
-  Because what a node sees depends only on time stamps, any interleaving of the nodes —
-  one process with the in-memory transport, or three over Zenoh — gives the same run.
-* **wall** — real time since the run's start; deliveries are processed when they arrive.
+Time is integer microseconds. A node is given its clock (:mod:`common.clock`): on the
+virtual clock (conservative) a tick at t runs once every delivery due before t is known
+and takes those deliveries by time stamp — the protocol of promises, horizons and
+readiness is :mod:`common.sync`; on the wall clock a tick runs at its real time and takes
+what has arrived. The runtime knows no node names: a node lists its :attr:`Node.peers`,
+and each inbox the peers it depends on.
 
 A node whose peer disappears (liveliness) stops waiting for it and paces itself at real
 time until the peer is back, so a vehicle keeps running (and stops safely) when its
@@ -27,7 +18,6 @@ operator dies.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 import weakref
@@ -39,6 +29,7 @@ from pathlib import Path
 import msgpack
 
 from common import keys
+from common.clock import RunClock
 from common.messages import (
     Clock,
     DecodeError,
@@ -49,10 +40,11 @@ from common.messages import (
     decode,
     encode,
 )
+from common.sync import NEVER, Horizon, Promise, due, released
 from common.transport import Handle, Transport
 
-NEVER = 2**62
-"""A time beyond every run, µs."""
+__all__ = ["NEVER", "Delivered", "Endpoint", "Inbox", "Node", "Outbox", "PeerWatch", "RunLog",
+           "read_log", "run_node", "run_virtual_inprocess"]
 
 
 @dataclass(order=True)
@@ -158,27 +150,28 @@ def read_log(path: Path) -> list[tuple[int, str, str, bytes]]:
 
 
 class Outbox:
-    """One outgoing stream (e.g. the vehicle's downlink): seq numbers, clocks, the log.
+    """One outgoing stream (e.g. the vehicle's downlink): seq numbers, promises, the log.
 
-    With ``carry_promise`` (the virtual clock) a data message is held until the end of the
-    node's step (:meth:`end_step`) and sent with the step's promise in its
-    ``next_send_us``, instead of a :class:`Clock` after it: one message instead of two. A
-    second data message in one step sends the first as it is.
+    A node hands its data messages to :meth:`queue`. On a conservative clock (virtual) a
+    data message waits there for the end of the node's step (:meth:`end_step`) and goes
+    with the step's promise in its ``next_send_us`` (:mod:`common.sync`), instead of a
+    :class:`Clock` after it: one message instead of two; a second data message in one step
+    sends the first as it is. On the wall clock :meth:`queue` publishes at once.
     """
 
     def __init__(self, transport: Transport, run_id: str, direction: str, sender: str,
-                 log: RunLog, carry_promise: bool = False):
-        self.carry_promise = carry_promise
+                 log: RunLog, hold_for_promise: bool = False):
+        self.hold_for_promise = hold_for_promise
         self._held: Message | None = None
         self.transport = transport
         self.run_id = run_id
         self.direction = direction
         self.sender = sender
         self.log = log
+        self.promise = Promise()
         self._seq = 0
         self.sent = 0
         self.clocks = 0
-        self.promised_us = -NEVER
         self._keys: dict[str, str] = {}  # per message type: its key on this stream
 
     def next_seq(self) -> int:
@@ -186,68 +179,86 @@ class Outbox:
         self._seq += 1
         return s
 
-    def send(self, msg: Message) -> None:
-        """Send ``msg`` (a data message is held to the end of the step, see the class)."""
-        if self.carry_promise and not isinstance(msg, Clock) and hasattr(msg, "next_send_us"):
+    def queue(self, msg: Message) -> None:
+        """A data message of this step: held for the step's promise (conservative clock)
+        or published now (wall clock)."""
+        if self.hold_for_promise:
             if self._held is not None:
-                self._publish(self._held)
+                self.publish(self._held)
             self._held = msg
-            return
-        self._publish(msg)
+        else:
+            self.publish(msg)
 
     def end_step(self, t_us: int, promise_us: int) -> None:
-        """Virtual clock, after each tick: the held message with the promise, or a clock
-        if the promise says more than the last one."""
-        held, self._held = self._held, None
+        """Conservative clock, after each step: the held message with the promise, or a
+        clock if the promise says more than the last one."""
+        held = self._held
         if held is not None:
-            self.promised_us = promise_us
-            self._publish(dataclasses.replace(held, next_send_us=promise_us))
-        elif promise_us != self.promised_us:  # a null message only when it says more
+            self._held = None
+            self.publish(self.promise.carried_by(held, promise_us))
+        elif self.promise.moved_on(promise_us):  # a null message only when it says more
             self.clock(t_us, promise_us)
 
     def flush(self) -> None:
-        """Send a held message as it is (no promise)."""
+        """Publish a held message as it is (no promise)."""
         held, self._held = self._held, None
         if held is not None:
-            self._publish(held)
+            self.publish(held)
 
-    def _publish(self, msg: Message) -> None:
-        key = self._keys.get(msg.TYPE)
+    def publish(self, msg: Message) -> None:
+        """Encode, log and publish ``msg`` now."""
+        mtype = msg.TYPE
+        key = self._keys.get(mtype)
         if key is None:
-            key = self._keys[msg.TYPE] = keys.stream(self.run_id, self.direction, keys.TX,
-                                                     msg.TYPE)
+            key = self._keys[mtype] = keys.stream(self.run_id, self.direction, keys.TX, mtype)
         data = encode(msg)
         self.log.write(msg.t_send_us, "tx", key, data)
         self.transport.publish(key, data)
-        if isinstance(msg, Clock):
+        if mtype == "clock":
             self.clocks += 1
         else:
             self.sent += 1
 
     def clock(self, t_us: int, next_send_us: int, final: bool = False) -> None:
-        self.promised_us = next_send_us
-        self._publish(Clock(sender=self.sender, seq=self.next_seq(), t_send_us=t_us,
-                            next_send_us=next_send_us, horizon_us=-1, final=final))
+        """Publish a clock with a promise (``final``: the stream ends)."""
+        self.publish(self.promise.clock(self.sender, self.next_seq(), t_us, next_send_us,
+                                        final))
 
 
 class Inbox:
-    """Deliveries arriving from the proxy on one direction, and its horizon."""
+    """Deliveries arriving from the proxy on one direction, and its horizon.
+
+    ``depends_on``: the peers whose loss releases a wait on this inbox (the sending node
+    and the proxy between), given by the node; ``by_time_stamp``: a conservative clock,
+    whose ticks take only the deliveries due before them.
+    """
 
     def __init__(self, direction: str, log: RunLog, now_us: Callable[[], int],
-                 wake: threading.Condition, accept: tuple[type[Message], ...]):
+                 wake: threading.Condition, accept: tuple[type[Message], ...],
+                 depends_on: tuple[str, ...] = (), by_time_stamp: bool = True):
         self.direction = direction
         self.log = log
         self.now_us = now_us
         self.wake = wake
         self.accept = accept
+        self.depends_on = depends_on
+        self.by_time_stamp = by_time_stamp
         self.pending: list[Delivered] = []
-        self.horizon_us = -NEVER
-        self.final = False
+        self.horizon = Horizon()
         self.delivered = 0
         self.rejected = 0
         self.reject_reasons: dict[str, int] = {}
         self.on_reject: Callable[[str], None] | None = None
         """Called with a reason for the first rejections (then every 100th)."""
+
+    @property
+    def final(self) -> bool:
+        """The stream has ended (its last clock arrived)."""
+        return self.horizon.final
+
+    @property
+    def horizon_us(self) -> int:
+        return self.horizon.horizon_us
 
     def on_sample(self, key: str, payload: bytes) -> None:
         """Transport callback: decode, validate, queue (never raises)."""
@@ -257,8 +268,7 @@ class Inbox:
             if isinstance(frame, Clock):
                 self.log.write(t, "rx", key, payload)
                 with self.wake:
-                    self.horizon_us = max(self.horizon_us, frame.horizon_us)
-                    self.final = self.final or frame.final
+                    self.horizon.on_clock(frame)
                     self.wake.notify_all()
                 return
             if not isinstance(frame, Delivery):
@@ -274,8 +284,7 @@ class Inbox:
             self.pending.append(Delivered(frame.t_deliver_us, frame.copy, msg.seq, msg,
                                           frame.delay_us, t))
             self.delivered += 1
-            if frame.horizon_us > self.horizon_us:  # the promise the message carried
-                self.horizon_us = frame.horizon_us
+            self.horizon.on_delivery(frame)
             self.wake.notify_all()
 
     def _reject(self, t_us: int, reason: str, payload: bytes) -> None:
@@ -288,20 +297,18 @@ class Inbox:
         if self.on_reject is not None and (n <= 10 or n % 100 == 0):  # no event flood
             self.on_reject(f"rejected #{n} on the {self.direction}link: {reason}")
 
-    def take(self, t_us: int | None) -> list[Delivered]:
-        """Deliveries due before ``t_us`` (all if None), sorted; the caller holds ``wake``."""
+    def take(self, t_us: int) -> list[Delivered]:
+        """Deliveries for a tick at ``t_us``, sorted (the caller holds ``wake``): those due
+        before it (by time stamp), or all that have arrived."""
         pending = self.pending
         if not pending:
             return []
-        if t_us is None:
-            due, self.pending = pending, []
+        if self.by_time_stamp:
+            now, self.pending = due(pending, t_us)
         else:
-            due, later = [], []
-            for d in pending:
-                (due if d.t_deliver_us < t_us else later).append(d)
-            self.pending = later
-        due.sort()
-        return due
+            now, self.pending = pending, []
+        now.sort()
+        return now
 
 
 class PeerWatch:
@@ -334,29 +341,49 @@ class PeerWatch:
         self._handle.close()
 
 
-class Node(ABC):
-    """A ticking node. Subclasses define the schedule and what a tick does."""
+class Endpoint:
+    """What every node of a run has, the proxy included: a name, the transport, the run's
+    clock, a message log, and the transport handles closed at the end."""
 
     name: str = "node"
-    peers: tuple[str, ...] = ()
-    """Nodes that must be alive before the first tick, and whose loss is handled."""
 
-    def __init__(self, transport: Transport, run_id: str, clock: str, log_path: Path | None,
-                 wall_origin_unix_us: int = 0):
-        if clock not in ("virtual", "wall"):
-            raise ValueError(f"clock must be virtual or wall, not {clock!r}")
+    def __init__(self, transport: Transport, run_id: str, clock: RunClock,
+                 log_path: Path | None):
+        if not isinstance(clock, RunClock):
+            raise TypeError(f"clock must be a RunClock (common.clock), not {clock!r}")
         self.transport = transport
         self.run_id = run_id
         self.clock = clock
-        # wall clock: every record at once (real time, few records); virtual: batched
-        self.log = RunLog(log_path, 0.0 if clock == "wall" else RunLog.FLUSH_INTERVAL_S)
+        self.log = RunLog(log_path, clock.log_flush_interval_s)
+        self._handles: list[Handle] = []
+
+    def now_us(self) -> int:
+        """The node's time on its clock, µs."""
+        return self.clock.now_us()
+
+    def clock_stats(self) -> dict:
+        """The clock's tick lateness: ``{"overruns": n, "worst_late_ms": x}``."""
+        return self.clock.stats()
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.close()
+        self._handles.clear()
+        self.log.close()
+
+
+class Node(Endpoint, ABC):
+    """A ticking node. Subclasses define the schedule and what a tick does."""
+
+    peers: tuple[str, ...] = ()
+    """Nodes that must be alive before the first tick, and whose loss is handled."""
+
+    def __init__(self, transport: Transport, run_id: str, clock: RunClock,
+                 log_path: Path | None):
+        super().__init__(transport, run_id, clock, log_path)
         self.wake = threading.Condition(threading.RLock())
         self.inboxes: dict[str, Inbox] = {}
         self.outboxes: dict[str, Outbox] = {}
-        self._handles: list[Handle] = []
-        self.wall_origin_unix_us = wall_origin_unix_us
-        """Wall clock: Unix time (µs) of t = 0; 0 = this node's start. Nodes sharing an
-        origin share one timeline, so a restarted node's stamps stay comparable."""
         self.t_us = 0
         self.events: list[tuple[int, str, str]] = []
         self.peer_watch: PeerWatch | None = None
@@ -364,6 +391,7 @@ class Node(ABC):
         self._telemetry_seq = 0
         self._telemetry_keys: dict[str, str] = {}
         self._loop_start_ns: int | None = None
+        self._loop_end_ns: int | None = None
         self.wait_s = 0.0  # virtual clock: wall time spent waiting for the inputs
         self.waits = 0
 
@@ -372,12 +400,17 @@ class Node(ABC):
         """Wall time from the first tick until now (or until :meth:`finish`), s."""
         if self._loop_start_ns is None:
             return 0.0
-        end = getattr(self, "_loop_end_ns", None) or time.perf_counter_ns()
+        end = self._loop_end_ns or time.perf_counter_ns()
         return (end - self._loop_start_ns) / 1e9
 
     # -- wiring ----------------------------------------------------------------------------
-    def add_inbox(self, direction: str, accept: tuple[type[Message], ...]) -> Inbox:
-        inbox = Inbox(direction, self.log, self.now_us, self.wake, accept)
+    def add_inbox(self, direction: str, accept: tuple[type[Message], ...],
+                  depends_on: tuple[str, ...] | None = None) -> Inbox:
+        """Subscribe to ``direction``'s deliveries. ``depends_on``: the peers whose loss
+        releases a wait on it (default: all of :attr:`peers`)."""
+        inbox = Inbox(direction, self.log, self.now_us, self.wake, accept,
+                      self.peers if depends_on is None else depends_on,
+                      by_time_stamp=self.clock.conservative)
         inbox.on_reject = lambda reason: self.event("rejected", reason)
         self.inboxes[direction] = inbox
         key = keys.stream(self.run_id, direction, keys.RX)
@@ -386,7 +419,7 @@ class Node(ABC):
 
     def add_outbox(self, direction: str) -> Outbox:
         box = Outbox(self.transport, self.run_id, direction, self.name, self.log,
-                     carry_promise=self.clock == "virtual")
+                     hold_for_promise=self.clock.conservative)
         self.outboxes[direction] = box
         return box
 
@@ -396,19 +429,11 @@ class Node(ABC):
         self._handles.append(self.transport.declare_alive(keys.alive(self.run_id, self.name)))
 
     def close(self) -> None:
-        for h in self._handles:
-            h.close()
         if self.peer_watch:
             self.peer_watch.close()
-        self.log.close()
+        super().close()
 
     # -- time ------------------------------------------------------------------------------
-    def now_us(self) -> int:
-        """The node's clock: simulated time (virtual) or real time since start (wall)."""
-        if self.clock == "virtual":
-            return self.t_us
-        return time.time_ns() // 1000 - self.wall_origin_unix_us
-
     def catch_up(self, t_us: int) -> None:  # noqa: B027 (optional hook, no-op by default)
         """Wall clock, joining a running timeline at ``t_us``: skip the past ticks.
 
@@ -478,8 +503,8 @@ class Node(ABC):
         return NEVER if nxt is None else nxt
 
     def announce(self) -> None:
-        """Virtual clock: the first promises, sent once the peers are present."""
-        if self.clock == "virtual":
+        """Conservative clock: the first promises, sent once the peers are present."""
+        if self.clock.conservative:
             for direction, box in self.outboxes.items():
                 box.clock(self.t_us, self.next_send_us(direction))
 
@@ -492,22 +517,13 @@ class Node(ABC):
             box.clock(t, NEVER, final=True)
 
     # -- readiness -------------------------------------------------------------------------
-    def _inbox_ready(self, inbox: Inbox, t_us: int) -> bool:
-        if inbox.final or inbox.horizon_us >= t_us:
-            return True
-        # A peer that has gone (after having been seen) no longer holds us back.
-        src = self.source_of(inbox.direction)
-        pw = self.peer_watch
-        return pw is not None and src in pw.seen and not (pw.alive(src) and pw.alive("netem"))
-
-    def source_of(self, direction: str) -> str:
-        """Name of the node whose stream arrives on ``direction``."""
-        return "operator" if direction == keys.UP else "vehicle"
-
     def ready(self, t_us: int) -> bool:
-        """Virtual clock: every delivery due before ``t_us`` is known (caller holds wake)."""
+        """Conservative clock: every delivery due before ``t_us`` is known on each inbox,
+        or a peer it depends on is lost (caller holds wake)."""
         for ib in self.inboxes.values():
-            if not (ib.final or ib.horizon_us >= t_us or self._inbox_ready(ib, t_us)):
+            h = ib.horizon
+            if not (h.final or h.horizon_us >= t_us or released(self.peer_watch,
+                                                                ib.depends_on)):
                 return False
         return True
 
@@ -517,20 +533,20 @@ class Node(ABC):
 
     def paced(self) -> bool:
         """A peer went away: pace at real time so that it can come back."""
-        pw = self.peer_watch
-        return pw is not None and any(p in pw.seen and not pw.alive(p) for p in self.peers)
+        return released(self.peer_watch, self.peers)
 
     # -- one step --------------------------------------------------------------------------
     def step(self, t_us: int) -> None:
-        """Take the due deliveries and run the tick at ``t_us`` (virtual or wall)."""
+        """Take the due deliveries and run the tick at ``t_us``; on a conservative clock
+        the outboxes then send the step's promises."""
         if self._loop_start_ns is None:
             self._loop_start_ns = time.perf_counter_ns()
         with self.wake:
-            limit = t_us if self.clock == "virtual" else None
-            delivered = {d: ib.take(limit) for d, ib in self.inboxes.items()}
+            delivered = {d: ib.take(t_us) for d, ib in self.inboxes.items()}
         self.t_us = t_us
+        self.clock.advance(t_us)
         self.tick(t_us, delivered)
-        if self.clock == "virtual":
+        if self.clock.conservative:
             for direction, box in self.outboxes.items():
                 box.end_step(t_us, self.next_send_us(direction))
 
@@ -538,8 +554,9 @@ class Node(ABC):
 def run_node(node: Node, timeout_s: float = 20.0, stop: threading.Event | None = None) -> None:
     """Run one node to its end in this thread (its own process, or a thread in wall mode).
 
-    Waits up to ``timeout_s`` for the peers to appear, then ticks: in virtual time as soon
-    as the inputs allow, in wall time at the tick's real time.
+    Waits up to ``timeout_s`` for the peers to appear, then ticks: on the wall clock at
+    each tick's real time (:meth:`~common.clock.RunClock.wait_until`), on a conservative
+    clock as soon as the inputs allow (:meth:`Node.ready`).
     """
     node.start()
     deadline = time.monotonic() + timeout_s
@@ -553,9 +570,9 @@ def run_node(node: Node, timeout_s: float = 20.0, stop: threading.Event | None =
                 raise TimeoutError(f"{node.name}: peers {missing} did not appear in "
                                    f"{timeout_s:g} s")
             node.wake.wait(min(left, 0.1))
-    if node.clock == "wall":
-        if node.wall_origin_unix_us == 0:
-            node.wall_origin_unix_us = time.time_ns() // 1000
+    clock = node.clock
+    clock.start()
+    if not clock.conservative:
         node.catch_up(node.now_us())
     node.announce()
     anchor: tuple[int, int] | None = None  # (wall µs, sim µs) where real-time pacing began
@@ -563,11 +580,7 @@ def run_node(node: Node, timeout_s: float = 20.0, stop: threading.Event | None =
         t = node.next_tick_us()
         if t is None:
             break
-        if node.clock == "wall":
-            delay = (t - node.now_us()) / 1e6
-            if delay > 0:
-                time.sleep(delay)
-        else:
+        if clock.conservative:
             with node.wake:
                 if not node.ready(t):
                     node.log.flush()  # a kill while waiting loses no record
@@ -586,6 +599,7 @@ def run_node(node: Node, timeout_s: float = 20.0, stop: threading.Event | None =
                     time.sleep(delay)
             else:
                 anchor = None
+        clock.wait_until(t)
         node.step(t)
     node.finish()
 

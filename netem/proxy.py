@@ -31,8 +31,10 @@ from pathlib import Path
 import numpy as np
 
 from common import keys
+from common.clock import RunClock, WallClock
 from common.messages import Clock, DecodeError, Delivery, decode, encode
-from common.runtime import NEVER, RunLog
+from common.runtime import Endpoint
+from common.sync import LinkHorizon
 from common.transport import Handle, Transport
 from netem.models import LinkConfig, LinkModel
 
@@ -44,6 +46,7 @@ class _Direction:
         self.name = name
         self.model = LinkModel(cfg, rng)
         self.min_delay_us = int(np.floor(self.model.min_delay_s * 1e6))
+        self.link = LinkHorizon(self.min_delay_us)
         self.lock = threading.Lock()
         self.seq = 0
         self.final = False
@@ -52,28 +55,27 @@ class _Direction:
         self.promises_alone = 0  # promises carried by a message no copy of was forwarded
 
 
-class ProxyNode:
-    """The netem proxy between the vehicle and the operator."""
+class ProxyNode(Endpoint):
+    """The netem proxy between the vehicle and the operator.
+
+    On a conservative clock (virtual) the timeline is the senders' stamps and the proxy's
+    own clock only stamps its log (real time since its start); on the wall clock it is
+    the run's clock (``run_proxy`` flushes a batched log every 0.1 s)."""
 
     name = "netem"
 
-    def __init__(self, transport: Transport, run_id: str, clock: str, downlink: LinkConfig,
-                 uplink: LinkConfig, seed: int, log_path: Path | None = None,
-                 wall_origin_unix_us: int = 0):
-        if clock not in ("virtual", "wall"):
-            raise ValueError(f"clock must be virtual or wall, not {clock!r}")
-        self.transport = transport
-        self.run_id = run_id
-        self.clock = clock
-        # wall clock: every record at once; virtual: batched (run_proxy flushes every 0.1 s)
-        self.log = RunLog(log_path, 0.0 if clock == "wall" else RunLog.FLUSH_INTERVAL_S)
+    def __init__(self, transport: Transport, run_id: str, clock: RunClock,
+                 downlink: LinkConfig, uplink: LinkConfig, seed: int,
+                 log_path: Path | None = None):
+        super().__init__(transport, run_id, clock, log_path)
+        self._stamps = WallClock() if clock.conservative else clock
+        self._stamps.start()
+        self._by_stamp = clock.conservative
         rng_down, rng_up = (np.random.default_rng(s)
                             for s in np.random.SeedSequence(seed).spawn(2))
         self.dirs = {keys.DOWN: _Direction("downlink", downlink, rng_down),
                      keys.UP: _Direction("uplink", uplink, rng_up)}
         self.done = threading.Event()
-        self._origin_us = wall_origin_unix_us or time.time_ns() // 1000
-        self._handles: list[Handle] = []
         self._relays: dict[str, Handle] = {}
         self._relay_lock = threading.Lock()
         self._heap: list[tuple[int, int, str, bytes]] = []
@@ -91,9 +93,8 @@ class ProxyNode:
         return key
 
     def now_us(self) -> int:
-        """The proxy's clock: Unix time from the run's wall origin, µs (virtual runs only
-        use it for log stamps; their timeline is the senders' stamps)."""
-        return time.time_ns() // 1000 - self._origin_us
+        """Real time from the run's wall origin (wall clock) or the proxy's start, µs."""
+        return self._stamps.now_us()
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -104,7 +105,7 @@ class ProxyNode:
         self._handles.append(self.transport.serve(keys.netem_stats(self.run_id),
                                                   lambda: json.dumps(self.stats()).encode()))
         self._handles.append(self.transport.watch_alive(keys.alive(self.run_id), self._relay))
-        if self.clock == "wall":
+        if not self._by_stamp:
             self._scheduler = threading.Thread(target=self._run_scheduler, daemon=True,
                                                name="netem-scheduler")
             self._scheduler.start()
@@ -120,9 +121,7 @@ class ProxyNode:
             for h in self._relays.values():
                 h.close()
             self._relays.clear()
-        for h in self._handles:
-            h.close()
-        self.log.close()
+        super().close()
 
     def _relay(self, key: str, alive: bool) -> None:
         node = keys.alive_node(key)
@@ -158,11 +157,11 @@ class ProxyNode:
                         self.done.set()
                 return
             # Virtual: the sender's time stamp is the timeline; wall: the proxy's arrival.
-            t_base = msg.t_send_us if self.clock == "virtual" else t_recv
+            by_stamp = self._by_stamp
+            t_base = msg.t_send_us if by_stamp else t_recv
             delays = d.model.transmit(t_base / 1e6, len(payload))
             rx_key = self._rx_key(direction, msg.TYPE)
-            promise = getattr(msg, "next_send_us", -1)  # a promise carried (virtual clock)
-            horizon = self._horizon(d, promise) if promise >= 0 else -1
+            horizon = d.link.carried(msg)  # of a promise carried (virtual clock), or -1
             carried = False  # the promise went out in a frame
             for copy, delay_s in enumerate(delays):
                 delay_us = max(int(round(delay_s * 1e6)), d.min_delay_us)
@@ -177,23 +176,17 @@ class ProxyNode:
                     self.log.write(t_recv, "rej", f"cannot forward: {exc}"[:200], payload[:256])
                     break
                 d.seq += 1
-                due = None if self.clock == "virtual" else t_recv + delay_us
+                due = None if by_stamp else t_recv + delay_us
                 self._publish(rx_key, frame, due)
                 carried = last and horizon >= 0
             if horizon >= 0 and not carried:  # lost, dropped or not forwardable: send it on
                 d.promises_alone += 1
-                self._forward_promise(direction, d, t_recv, promise, False)
-
-    @staticmethod
-    def _horizon(d: _Direction, next_send_us: int) -> int:
-        """The receiver's horizon for a sender's promise: + the link's minimum delay."""
-        return NEVER if next_send_us >= NEVER else min(next_send_us + d.min_delay_us, NEVER)
+                self._forward_promise(direction, d, t_recv, msg.next_send_us, False)
 
     def _forward_promise(self, direction: str, d: _Direction, t_recv: int,
                          next_send_us: int, final: bool) -> None:
         """A clock with the horizon of a promise (the caller holds ``d.lock``)."""
-        out = Clock(sender=self.name, seq=d.seq, t_send_us=t_recv, next_send_us=next_send_us,
-                    horizon_us=self._horizon(d, next_send_us), final=final)
+        out = d.link.clock(self.name, d.seq, t_recv, next_send_us, final)
         d.seq += 1
         self._publish(self._rx_key(direction, "clock"), encode(out), None)
 
@@ -268,7 +261,7 @@ def run_proxy(proxy: ProxyNode, stop: threading.Event | None = None,
             break
         proxy.done.wait(0.1)
         proxy.log.flush()  # records of a quiet spell reach the file, so a kill loses none
-    if proxy.clock == "wall":  # let frames still in flight go out
+    if not proxy.clock.conservative:  # let frames still in flight go out
         end = time.monotonic() + 2.0
         while proxy._heap and time.monotonic() < end:
             time.sleep(0.01)

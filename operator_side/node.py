@@ -23,6 +23,7 @@ import math
 from pathlib import Path
 
 from common import keys
+from common.clock import make_clock
 from common.config import RunConfig
 from common.messages import ReferencePose, SteerCommand, VehicleState
 from common.pose import Pose2
@@ -46,9 +47,8 @@ class OperatorNode(Node):
 
     def __init__(self, cfg: RunConfig, transport: Transport, out_dir: Path | None,
                  track: Track):
-        super().__init__(transport, cfg.run_id, cfg.clock,
-                         out_dir / "operator.log" if out_dir else None,
-                         wall_origin_unix_us=cfg.wall_origin_unix_us)
+        super().__init__(transport, cfg.run_id, make_clock(cfg.clock, cfg.wall_origin_unix_us),
+                         out_dir / "operator.log" if out_dir else None)
         self.cfg = cfg
         self.out_dir = out_dir
         self.track = track
@@ -104,7 +104,7 @@ class OperatorNode(Node):
                                       st.oracle_yaw_rad, st.oracle_speed_mps, self.driver,
                                       self._hint)
         self._hint = proj.index
-        self.up.send(SteerCommand(sender=self.name, seq=self.up.next_seq(), t_send_us=t_us,
+        self.up.queue(SteerCommand(sender=self.name, seq=self.up.next_seq(), t_send_us=t_us,
                                   steer_rad=steer, speed_mps=self.v_ref, basis_seq=st.seq,
                                   basis_t_us=st.t_send_us))
 
@@ -122,7 +122,7 @@ class OperatorNode(Node):
             "d_x_m": dec.d.x_m, "d_y_m": dec.d.y_m, "tau_s": tau, "l_ind_m": dec.lookahead_m,
             "ref_x_m": dec.pose.x_m, "ref_y_m": dec.pose.y_m,
             "cprime_x_m": dec.c_prime.x_m, "cprime_y_m": dec.c_prime.y_m})
-        self.up.send(ReferencePose(sender=self.name, seq=self.up.next_seq(), t_send_us=t_us,
+        self.up.queue(ReferencePose(sender=self.name, seq=self.up.next_seq(), t_send_us=t_us,
                                    frame=dec.frame, x_m=dec.pose.x_m, y_m=dec.pose.y_m,
                                    yaw_rad=dec.pose.yaw_rad, speed_mps=self.v_ref,
                                    basis_seq=st.seq, basis_t_us=st.t_send_us))

@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common import keys
+from common.clock import VirtualClock
 from common.messages import (
     MAX_MESSAGE_BYTES,
     Clock,
@@ -74,7 +75,8 @@ class Harness:
         self.bus = InMemoryBus()
         self.run = run
         down, up = delay if isinstance(delay, tuple) else link_pair_config(delay)
-        self.proxy = ProxyNode(self.bus.transport(), run, "virtual", down, up, seed, log_path)
+        self.proxy = ProxyNode(self.bus.transport(), run, VirtualClock(), down, up, seed,
+                               log_path)
         self.proxy.start()
         self.tx = self.bus.transport()
         self.rx = self.bus.transport()

@@ -240,6 +240,7 @@ def test_killed_process_keeps_every_record_written_before_its_last_flush(tmp_pat
 
 def test_telemetry_is_built_only_for_a_listener_and_counts_every_sample():
     from common import keys
+    from common.clock import VirtualClock
     from common.messages import decode
     from common.runtime import Node
     from common.transport import InMemoryBus
@@ -254,7 +255,7 @@ def test_telemetry_is_built_only_for_a_listener_and_counts_every_sample():
             pass
 
     bus = InMemoryBus()
-    node = Quiet(bus.transport(), "r1", "virtual", None)
+    node = Quiet(bus.transport(), "r1", VirtualClock(), None)
     calls = []
 
     def values():
@@ -277,9 +278,10 @@ def test_telemetry_is_built_only_for_a_listener_and_counts_every_sample():
 
 
 def test_outbox_carries_the_steps_promise_in_its_last_data_message():
-    """Virtual clock: a data message waits for the end of its step and carries the promise
-    (no clock after it); an earlier one in the same step goes as it is; a step without
-    data sends a clock only when the promise moves on; the wall clock sends at once."""
+    """Virtual clock: a queued data message waits for the end of its step and carries the
+    promise (no clock after it); an earlier one in the same step goes as it is; a step
+    without data sends a clock only when the promise moves on; the wall clock sends at
+    once."""
     from common.messages import Clock, SteerCommand, decode
     from common.runtime import Outbox, RunLog
     from common.transport import InMemoryBus
@@ -293,8 +295,8 @@ def test_outbox_carries_the_steps_promise_in_its_last_data_message():
         return SteerCommand(sender="operator", seq=seq, t_send_us=1000 * seq, steer_rad=0.0,
                             speed_mps=6.0, basis_seq=-1, basis_t_us=0)
 
-    box = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None), carry_promise=True)
-    box.send(cmd(0))
+    box = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None), hold_for_promise=True)
+    box.queue(cmd(0))
     assert got == []
     box.end_step(0, 33_333)
     assert got == [dataclasses.replace(cmd(0), next_send_us=33_333)]
@@ -302,14 +304,131 @@ def test_outbox_carries_the_steps_promise_in_its_last_data_message():
     assert len(got) == 1
     box.end_step(33_333, 66_667)  # nothing sent, the promise moved on: a clock
     assert isinstance(got[-1], Clock) and got[-1].next_send_us == 66_667
-    box.send(cmd(1))
-    box.send(cmd(2))
+    box.queue(cmd(1))
+    box.queue(cmd(2))
     assert got[-1] == cmd(1)  # the earlier message of the step goes without a promise
     box.end_step(66_667, 100_000)
     assert got[-1] == dataclasses.replace(cmd(2), next_send_us=100_000)
-    box.send(cmd(3))
+    box.queue(cmd(3))
     box.flush()
     assert got[-1] == cmd(3) and (box.sent, box.clocks) == (4, 1)
     wall = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None))
-    wall.send(cmd(4))
+    wall.queue(cmd(4))
     assert got[-1] == cmd(4)
+
+
+# --- clocks and synchronisation as objects ---------------------------------------------------
+def test_wall_clock_counts_ticks_that_start_late_and_the_virtual_clock_never_waits():
+    from common.clock import VirtualClock, WallClock, make_clock
+
+    wall = WallClock(tolerance_us=10**9)  # nothing counts as late but the past below
+    wall.start()
+    assert wall.origin_unix_us > 0
+    wall.wait_until(wall.now_us() - 5 * 10**8)  # a tick 500 s in the past: returns at once
+    assert wall.stats()["overruns"] == 0 and wall.stats()["worst_late_ms"] >= 5e5
+    strict = WallClock(origin_unix_us=wall.origin_unix_us, tolerance_us=0)
+    strict.wait_until(-1_000_000)
+    strict.wait_until(-2_000_000)
+    assert strict.stats()["overruns"] == 2 and strict.ticks == 2
+    v = VirtualClock()
+    v.wait_until(10**12)  # at once
+    v.advance(40_000)
+    assert v.now_us() == 40_000 and v.stats() == {"overruns": 0, "worst_late_ms": 0.0}
+    assert (make_clock("virtual").conservative, make_clock("wall").conservative) == (True, False)
+    with pytest.raises(ValueError, match="clock"):
+        make_clock("sundial")
+
+
+def test_sync_horizons_promises_and_peer_loss():
+    from common.messages import Clock
+    from common.sync import NEVER, Horizon, LinkHorizon, Promise, due, released
+
+    link = LinkHorizon(200_000)
+    assert (link.horizon(33_333), link.horizon(NEVER)) == (233_333, NEVER)
+    h = Horizon()
+    assert not h.reached(0)
+    h.on_clock(link.clock("netem", 0, 0, 33_333, False))
+    assert h.reached(233_333) and not h.reached(233_334)
+    h.on_clock(Clock(sender="netem", seq=1, t_send_us=0, next_send_us=0, horizon_us=5,
+                     final=False))
+    assert h.horizon_us == 233_333  # a horizon never goes back
+    h.on_clock(link.clock("netem", 2, 0, NEVER, True))
+    assert h.final and h.reached(NEVER)
+    p = Promise()
+    assert p.moved_on(0)
+    p.clock("vehicle", 0, 0, 10_000)
+    assert not p.moved_on(10_000) and p.moved_on(20_000)
+
+    class D:
+        def __init__(self, t):
+            self.t_deliver_us = t
+
+    now, later = due([D(5), D(10), D(11)], 10)
+    assert [d.t_deliver_us for d in now] == [5] and [d.t_deliver_us for d in later] == [10, 11]
+
+    class Watch:
+        seen = {"a", "b"}
+        alive_now = {"a"}
+
+        def alive(self, n):
+            return n in self.alive_now
+
+    assert released(Watch(), ("a", "b")) and not released(Watch(), ("a", "c"))
+    assert not released(None, ("a",))
+
+
+def test_the_runtime_knows_no_node_names():
+    """Two nodes named freely, with a relay of their own in the middle: the inboxes depend
+    on the peers their node names, and the virtual run is ready, ticks and ends."""
+    from common.clock import VirtualClock
+    from common.messages import SteerCommand
+    from common.runtime import Node, run_virtual_inprocess
+    from common.transport import InMemoryBus
+
+    class Relay:  # stands for a proxy: tx → rx with the promise as the horizon
+        def __init__(self, transport):
+            from common.messages import Clock, Delivery, decode, encode
+
+            def fwd(key, payload, d):
+                m = decode(payload)
+                rx = keys.stream("r", d, keys.RX, m.TYPE)
+                if isinstance(m, Clock):
+                    out = Clock(sender="mid", seq=0, t_send_us=0, next_send_us=m.next_send_us,
+                                horizon_us=m.next_send_us, final=m.final)
+                else:
+                    out = Delivery(sender="mid", seq=0, t_send_us=0,
+                                   t_deliver_us=m.t_send_us, delay_us=0, copy=0,
+                                   payload=payload, horizon_us=m.next_send_us)
+                transport.publish(rx, encode(out))
+
+            for d in (keys.UP, keys.DOWN):
+                transport.subscribe(keys.stream("r", d, keys.TX),
+                                    lambda k, p, d=d: fwd(k, p, d))
+            transport.declare_alive(keys.alive("r", "mid"))
+
+    class Ping(Node):
+        def __init__(self, transport, name, peer, rx, tx):
+            self.name, self.peers = name, (peer, "mid")
+            super().__init__(transport, "r", VirtualClock(), None)
+            self.inbox = self.add_inbox(rx, (SteerCommand,))
+            self.out = self.add_outbox(tx)
+            self.k, self.got = 0, []
+
+        def next_tick_us(self):
+            return None if self.k >= 5 else self.k * 10_000
+
+        def tick(self, t_us, delivered):
+            self.got += [d.msg.seq for ds in delivered.values() for d in ds]
+            self.out.queue(SteerCommand(sender=self.name, seq=self.out.next_seq(),
+                                        t_send_us=t_us, steer_rad=0.0, speed_mps=1.0,
+                                        basis_seq=-1, basis_t_us=0))
+            self.k += 1
+
+    bus = InMemoryBus()
+    Relay(bus.transport())
+    a = Ping(bus.transport(), "alpha", "beta", keys.DOWN, keys.UP)
+    b = Ping(bus.transport(), "beta", "alpha", keys.UP, keys.DOWN)
+    run_virtual_inprocess([a, b])
+    # (seq 0 is the first promise, a clock) each message taken at the tick after its stamp
+    assert a.got == [1, 2, 3, 4] and b.got == [1, 2, 3, 4]
+    assert a.inbox.depends_on == ("beta", "mid") and a.clock_stats()["overruns"] == 0

@@ -80,6 +80,7 @@ def run_role(args: argparse.Namespace) -> int:
             node = make(cfg, transport, run_dir)
             try:
                 run_node(node, cfg.zenoh.startup_timeout_s, stop)
+                runner.write_clock_stats(node, run_dir)
                 print(json.dumps({"node": node.name, "loop_wall_time_s": node.loop_wall_time_s,
                                   "wait_s": node.wait_s, "waits": node.waits}))
             finally:

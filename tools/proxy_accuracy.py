@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common import keys
+from common.clock import WallClock
 from common.messages import Clock, Delivery, VehicleState, decode, encode
 
 RUN_ID = "wall-accuracy"
@@ -85,7 +86,7 @@ def measure_wall_delivery(delay: str = "paper", n: int = 400, rate_hz: float = 1
         opened.append(sender)
         receiver = ZenohTransport(ZenohConfig(connect=(ep,)))
         opened.append(receiver)
-        proxy = ProxyNode(opened[0], RUN_ID, "wall", down, up, seed=seed)
+        proxy = ProxyNode(opened[0], RUN_ID, WallClock(), down, up, seed=seed)
         proxy.start()
 
         def on_rx(key: str, payload: bytes) -> None:

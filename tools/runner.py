@@ -31,10 +31,11 @@ from common.track import Track
 WALL_START_S = 3.0
 """Wall clock: seconds from launch to the run's t = 0 (Zenoh sessions open in ~1.5 s)."""
 WALL_FIELDS = ("wall_time_s", "realtime_factor", "loop_wall_time_s", "loop_realtime_factor",
-               "nmpc", "compute_s")
+               "nmpc", "compute_s", "clock_stats")
 """Summary fields that depend on the machine, not on the run (``nmpc`` holds solve times,
 ``compute_s`` the wall seconds the vehicle spent in its numerical cores: plant, track
-lookups, EKF (sensors included), NMPC)."""
+lookups, EKF (sensors included), NMPC; ``clock_stats`` per node the wall clock's ticks
+that started late, ``{"overruns": n, "worst_late_ms": x}``)."""
 
 
 def load_track(cfg: RunConfig) -> Track:
@@ -79,13 +80,13 @@ def prepare_run(cfg: RunConfig) -> tuple[RunConfig, Path]:
 
 
 def make_proxy(cfg: RunConfig, transport, run_dir: Path | None):
+    from common.clock import make_clock
     from netem.presets import link_pair_config
     from netem.proxy import ProxyNode
 
     down, up = link_pair_config(cfg.delay)
-    return ProxyNode(transport, cfg.run_id, cfg.clock, down, up, cfg.seed,
-                     run_dir / "netem.log" if run_dir else None,
-                     wall_origin_unix_us=cfg.wall_origin_unix_us)
+    return ProxyNode(transport, cfg.run_id, make_clock(cfg.clock, cfg.wall_origin_unix_us),
+                     down, up, cfg.seed, run_dir / "netem.log" if run_dir else None)
 
 
 def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, plant=None, nmpc=None,
@@ -105,6 +106,11 @@ def write_json(path: Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
     os.replace(tmp, path)
+
+
+def write_clock_stats(node, run_dir: Path) -> None:
+    """``<node>_clock.json``: the node's clock lateness (:meth:`Node.clock_stats`)."""
+    write_json(run_dir / f"{node.name}_clock.json", node.clock_stats())
 
 
 def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None) -> None:
@@ -143,6 +149,8 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
                 t.join()
             if errors:
                 raise errors[0]
+        for n in (vehicle, operator):
+            write_clock_stats(n, run_dir)
     finally:
         write_json(run_dir / "netem_stats.json", proxy.stats())
         for n in (vehicle, operator):
@@ -246,6 +254,8 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float) -> dict:
         "nmpc": veh["nmpc"],
         "compute_s": veh["compute_s"],
         "ekf": veh["ekf"],
+        "clock_stats": {n: json.loads(p.read_text()) for n in ("vehicle", "operator")
+                        if (p := run_dir / f"{n}_clock.json").exists()},
         "noise_set": cfg.noise_set if cfg.mode == "srpt-ekf" else None,
         "run_id": cfg.run_id,
         "run_dir": str(run_dir),

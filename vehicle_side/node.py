@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from common import keys
+from common.clock import make_clock
 from common.config import RunConfig
 from common.messages import ReferencePose, SteerCommand, VehicleState
 from common.metrics import region_table, window_errors
@@ -122,9 +123,8 @@ class VehicleNode(Node):
 
     def __init__(self, cfg: RunConfig, transport: Transport, out_dir: Path | None,
                  track: Track, plant: Plant | None = None, nmpc: Nmpc | None = None):
-        super().__init__(transport, cfg.run_id, cfg.clock,
-                         out_dir / "vehicle.log" if out_dir else None,
-                         wall_origin_unix_us=cfg.wall_origin_unix_us)
+        super().__init__(transport, cfg.run_id, make_clock(cfg.clock, cfg.wall_origin_unix_us),
+                         out_dir / "vehicle.log" if out_dir else None)
         self.cfg = cfg
         self.vc = cfg.vehicle
         self.out_dir = out_dir
@@ -422,7 +422,7 @@ class VehicleNode(Node):
             echo_t_send_us=newest.msg.t_send_us if newest else 0,
             echo_hold_us=t_us - self._newest_taken_us if newest else 0,
             safe_stop=self.safe_stop)
-        self.down.send(msg)
+        self.down.queue(msg)
 
     def _telemetry(self, t_us: int, row: tuple) -> None:
         # the values are gathered only if someone listens
