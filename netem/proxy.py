@@ -8,9 +8,9 @@ depend on how their callbacks interleave.
 * Virtual clock: a message sent at ``t_send_us`` is forwarded at once inside a
   :class:`~common.messages.Delivery` frame with ``t_deliver_us = t_send_us + delay``; a
   sender's promise is forwarded with ``horizon_us = next_send_us + min_delay_us`` (the
-  conservative-synchronisation lookahead): a :class:`~common.messages.Clock`'s as a
-  clock, one a data message carries in the frame of its last copy, or as a clock when
-  no copy is forwarded.
+  conservative-synchronisation lookahead, :class:`common.sync.LinkHorizon`): a
+  :class:`~common.messages.Clock`'s as a clock, one a data message carries in the frame
+  of its last copy, or as a clock when no copy is forwarded.
 * Wall clock: the frame is published when its delay has elapsed after arrival, by a
   scheduler thread.
 
@@ -68,8 +68,10 @@ class ProxyNode(Endpoint):
                  downlink: LinkConfig, uplink: LinkConfig, seed: int,
                  log_path: Path | None = None):
         super().__init__(transport, run_id, clock, log_path)
-        self._stamps = WallClock() if clock.conservative else clock
-        self._stamps.start()
+        stamps = WallClock() if clock.conservative else clock
+        stamps.start()
+        self.now_us = stamps.now_us  # per message: one call, not two
+        """Real time from the run's wall origin (wall clock) or the proxy's start, µs."""
         self._by_stamp = clock.conservative
         rng_down, rng_up = (np.random.default_rng(s)
                             for s in np.random.SeedSequence(seed).spawn(2))
@@ -91,10 +93,6 @@ class ProxyNode(Endpoint):
             key = self._rx_keys[direction, mtype] = keys.stream(self.run_id, direction,
                                                                 keys.RX, mtype)
         return key
-
-    def now_us(self) -> int:
-        """Real time from the run's wall origin (wall clock) or the proxy's start, µs."""
-        return self._stamps.now_us()
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:

@@ -45,6 +45,8 @@ def test_inprocess_lap_without_delay(tmp_path):
     assert m["dropped"] == 0 and m["rejected"] == 0
     # 30 Hz both ways over ~71 s, nothing lost below the proxy.
     assert m["sent"] == pytest.approx(2 * 30 * s["sim_time_s"], rel=0.02)
+    never_late = {"overruns": 0, "worst_late_ms": 0.0}  # the virtual clock does not wait
+    assert s["clock_stats"] == {"vehicle": never_late, "operator": never_late}
     run_dir = Path(s["run_dir"])
     for name in ("config.toml", "vehicle.log", "operator.log", "netem.log",
                  "vehicle_traj.csv", "summary.json", "netem_stats.json"):
@@ -167,6 +169,8 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
             if p.poll() is None:
                 p.kill()
     result = json.loads((run_dir / "vehicle_result.json").read_text())
+    late = json.loads((run_dir / "vehicle_clock.json").read_text())  # the wall loop's count
+    assert late["overruns"] >= 0 and late["worst_late_ms"] >= 0.0
     events = result["events"]
     # After the kill (the vehicle sees the operator's liveliness token go): exactly one safe
     # stop, by the watchdog on the first 10 ms tick more than 0.5 s after the last valid
