@@ -356,6 +356,7 @@ class Endpoint:
         self.clock = clock
         self.log = RunLog(log_path, clock.log_flush_interval_s)
         self._handles: list[Handle] = []
+        self.now_us = clock.now_us  # called per message and tick: the clock's own method
 
     def now_us(self) -> int:
         """The node's time on its clock, µs."""

@@ -70,7 +70,7 @@ class ProxyNode(Endpoint):
         super().__init__(transport, run_id, clock, log_path)
         stamps = WallClock() if clock.conservative else clock
         stamps.start()
-        self.now_us = stamps.now_us  # per message: one call, not two
+        self.now_us = stamps.now_us
         """Real time from the run's wall origin (wall clock) or the proxy's start, µs."""
         self._by_stamp = clock.conservative
         rng_down, rng_up = (np.random.default_rng(s)
