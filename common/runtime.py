@@ -40,7 +40,7 @@ from common.messages import (
     decode,
     encode,
 )
-from common.sync import NEVER, Horizon, Promise, due, released
+from common.sync import NEVER, Horizon, Promise, due, ready, released
 from common.transport import Handle, Transport
 
 __all__ = ["NEVER", "Delivered", "Endpoint", "Inbox", "Node", "Outbox", "PeerWatch", "RunLog",
@@ -66,7 +66,8 @@ class RunLog:
     Each record is ``[t_us, direction, key, payload_bytes]`` (direction "tx", "rx",
     "rej" for a rejected payload with the reason as key, "evt" for node events).
 
-    Records are gathered in memory and written to the file, whole records at a time, at
+    Records are gathered in memory (packed when they are written) and written to the
+    file, whole records at a time, at
     the first record after ``flush_interval_s`` of wall time since the last write (0: at
     every record), when 64 KiB are pending, on :meth:`flush` (the node loop calls it before
     it waits for its peers) and on :meth:`close` (also at garbage collection and interpreter
@@ -83,26 +84,26 @@ class RunLog:
     def __init__(self, path: Path | None, flush_interval_s: float = FLUSH_INTERVAL_S):
         self._f = open(path, "ab", buffering=0) if path else None  # noqa: SIM115 (kept open)
         self._lock = threading.Lock()
-        self._buf = bytearray()
+        self._recs: list[tuple[int, str, str, bytes]] = []
+        self._pending_bytes = 0
         self._interval = flush_interval_s
         self._next_flush = time.monotonic() + flush_interval_s
-        self._pack = msgpack.Packer(use_bin_type=True).pack  # used under the lock only
         if self._f is not None:
-            self._finalizer = weakref.finalize(self, _flush_file, self._f, self._buf)
+            self._finalizer = weakref.finalize(self, _flush_file, self._f, self._recs)
 
     def write(self, t_us: int, direction: str, key: str, payload: bytes) -> None:
         if self._f is None:
             return
         with self._lock:
-            buf = self._buf
-            buf += self._pack([int(t_us), direction, key, payload])
-            if len(buf) >= self._MAX_PENDING or time.monotonic() >= self._next_flush:
+            self._recs.append((int(t_us), direction, key, payload))
+            self._pending_bytes += len(payload) + len(key)
+            if self._pending_bytes >= self._MAX_PENDING or time.monotonic() >= self._next_flush:
                 self._flush_locked()
 
     def _flush_locked(self) -> None:
-        if self._f is not None and self._buf:
-            _write_all(self._f, self._buf)
-            self._buf.clear()
+        if self._f is not None and self._recs:
+            _write_records(self._f, self._recs)
+        self._pending_bytes = 0
         self._next_flush = time.monotonic() + self._interval
 
     def flush(self) -> None:
@@ -119,20 +120,22 @@ class RunLog:
                 self._f = None
 
 
-def _write_all(f, data: bytearray) -> None:
-    view = memoryview(data)
+def _write_records(f, recs: list) -> None:
+    """Pack ``recs`` (emptied) and write them whole to the unbuffered file ``f``."""
+    pack = msgpack.Packer(use_bin_type=True).pack
+    view = memoryview(b"".join(map(pack, recs)))
+    recs.clear()
     while view:
         n = f.write(view)
         view = view[n:]
     view.release()
 
 
-def _flush_file(f, buf: bytearray) -> None:
+def _flush_file(f, recs: list) -> None:
     """Finaliser of a :class:`RunLog` that was not closed: write what is pending."""
     if not f.closed:
-        if buf:
-            _write_all(f, buf)
-            buf.clear()
+        if recs:
+            _write_records(f, recs)
         f.close()
 
 
@@ -243,6 +246,7 @@ class Inbox:
         self.accept = accept
         self.depends_on = depends_on
         self.by_time_stamp = by_time_stamp
+        self._lock = wake._lock  # holding it is holding ``wake`` (one call, not two)
         self.pending: list[Delivered] = []
         self.horizon = Horizon()
         self.delivered = 0
@@ -280,7 +284,7 @@ class Inbox:
             self._reject(t, str(exc), payload)
             return
         self.log.write(t, "rx", key, payload)
-        with self.wake:
+        with self._lock:
             self.pending.append(Delivered(frame.t_deliver_us, frame.copy, msg.seq, msg,
                                           frame.delay_us, t))
             self.delivered += 1
@@ -382,7 +386,8 @@ class Node(Endpoint, ABC):
     def __init__(self, transport: Transport, run_id: str, clock: RunClock,
                  log_path: Path | None):
         super().__init__(transport, run_id, clock, log_path)
-        self.wake = threading.Condition(threading.RLock())
+        self._lock = threading.RLock()
+        self.wake = threading.Condition(self._lock)
         self.inboxes: dict[str, Inbox] = {}
         self.outboxes: dict[str, Outbox] = {}
         self.t_us = 0
@@ -521,12 +526,7 @@ class Node(Endpoint, ABC):
     def ready(self, t_us: int) -> bool:
         """Conservative clock: every delivery due before ``t_us`` is known on each inbox,
         or a peer it depends on is lost (caller holds wake)."""
-        for ib in self.inboxes.values():
-            h = ib.horizon
-            if not (h.final or h.horizon_us >= t_us or released(self.peer_watch,
-                                                                ib.depends_on)):
-                return False
-        return True
+        return ready(self.inboxes.values(), t_us, self.peer_watch)
 
     def peers_present(self) -> bool:
         pw = self.peer_watch
@@ -542,7 +542,7 @@ class Node(Endpoint, ABC):
         the outboxes then send the step's promises."""
         if self._loop_start_ns is None:
             self._loop_start_ns = time.perf_counter_ns()
-        with self.wake:
+        with self._lock:  # = holding self.wake
             delivered = {d: ib.take(t_us) for d, ib in self.inboxes.items()}
         self.t_us = t_us
         self.clock.advance(t_us)

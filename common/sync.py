@@ -99,6 +99,15 @@ def released(peer_watch, depends_on: Iterable[str]) -> bool:
         p in peer_watch.seen and not peer_watch.alive(p) for p in depends_on)
 
 
+def ready(inboxes: Iterable, t_us: int, peer_watch) -> bool:
+    """A tick at ``t_us`` may run: on each inbox (``.horizon``, ``.depends_on``) every
+    delivery before it is known, or a peer the inbox depends on is lost."""
+    for ib in inboxes:
+        if not (ib.horizon.reached(t_us) or released(peer_watch, ib.depends_on)):
+            return False
+    return True
+
+
 class LinkHorizon:
     """The proxy's side of one direction: promises become horizons (+ the link's minimum
     delay). A data message's promise goes in the frame of its last copy; when no copy is
