@@ -9,8 +9,9 @@ fails, it warns once and returns ``fun`` itself (CasADi's virtual machine), whic
 the same numbers, only slower.
 
 ``FastFunction`` calls a Function through ``Function.buffer()`` with preallocated
-numpy arrays: measured here ~1 µs per call for small functions against ~20 µs through
-the ordinary ``__call__`` with DM conversion.
+numpy arrays, skipping the conversion to and from ``DM`` of the ordinary ``__call__``
+(the cost of a small function's call is then mostly its own C; figures in
+PERFORMANCE.md).
 
 The cache directory is ``$SRPT_CACHE_DIR`` or ``~/.cache/srpt-teleop``.
 """
@@ -34,10 +35,8 @@ FAST_FLAGS = ("-O3", "-fno-math-errno", "-fno-semantic-interposition", "-fno-plt
 """Flags that leave every floating-point operation as it is (no -ffast-math, no FMA
 contraction) and let the compiler inline CasADi's small helpers (``casadi_sq``,
 ``casadi_fmax``: called through the PLT otherwise), call libm without PLT stubs, and
-inline sqrt (no errno to set: CasADi never reads it). The plant's step measured 6-9 %
-faster with them, the NMPC's linearisation ~10 %, ``-fno-math-errno`` alone 2-7 % more;
-results bit-identical (the four reference laps; the tyre model no longer has the
-cos(atan) that gcc rewrites under that flag). A compiler that rejects them gets
+inline sqrt (no errno to set: CasADi never reads it). Results are those of
+``DEFAULT_FLAGS``; speed-ups in PERFORMANCE.md. A compiler that rejects them gets
 ``DEFAULT_FLAGS`` instead."""
 _warned = False
 
@@ -112,7 +111,8 @@ class FastFunction:
     """Call a dense-input CasADi Function through its buffer with numpy arrays.
 
     The returned arrays are views of internal buffers, overwritten by the next call:
-    copy them if they must survive it.
+    copy them if they must survive it. A caller that fills ``inputs`` in place itself
+    calls ``evaluate()`` and reads ``outputs``.
     """
 
     def __init__(self, fun: ca.Function):
@@ -124,12 +124,18 @@ class FastFunction:
             self._buf.set_arg(i, memoryview(a))
         for i, a in enumerate(self._out):
             self._buf.set_res(i, memoryview(a))
+        self.inputs: tuple[np.ndarray, ...] = tuple(self._in)
+        """The input buffers (dense nonzeros, column-major), read by ``evaluate``."""
+        self.outputs: tuple[np.ndarray, ...] = tuple(self._out)
+        """The output buffers, written by ``evaluate``."""
+        self.evaluate = self._eval
+        """Evaluate the function on ``inputs`` into ``outputs``."""
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
         if len(args) != len(self._in):
             raise ValueError(f"{self.fun.name()} takes {len(self._in)} inputs, got {len(args)}")
         for dst, src in zip(self._in, args, strict=True):
-            # as ``dst[:] = np.ravel(src)``, without that wrapper's cost (~0.3 µs a call)
+            # as ``dst[:] = np.ravel(src)``; an array is assigned without the wrapper
             if type(src) is np.ndarray:
                 dst[:] = src if src.ndim == 1 else src.ravel()
             else:

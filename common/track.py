@@ -12,26 +12,31 @@ the EN 14067-6 formula is not available): w(s) = w_peak · exp(−|s − s_c| / 
 Projection treats the samples as a polyline whose normals are interpolated linearly
 between samples, so the foot point and the normal move continuously along the track; on
 an arc the remaining error is the chord sagitta κ·Δs²/8 (< 0.2 mm for R = 8 m, Δs = 0.1 m).
+The foot-point computation is written once, in CasADi, in :mod:`common.projection`; the
+track passes it the rows of its samples near the query point and compiles it on first use.
 """
 
 from __future__ import annotations
 
 import bisect
 import math
+from array import array
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.optimize import brentq
 from scipy.spatial import cKDTree
 from scipy.special import j0
 
+from common import projection as _pj
+
 SAMPLE_STEP_M = 0.1  #: largest spacing of the stored centre-line samples, m
 FINE_PER_SAMPLE = 10  #: integration steps per sample interval (0.01 m steps)
 MU_MAX = 1.5  #: largest accepted road friction coefficient, -
-LOCAL_WINDOW = 100  #: samples either side of the hint searched by ``project`` (≈ 10 m)
+LOCAL_WINDOW = 16  #: samples either side of the hint searched by ``project`` (≈ 1.6 m)
 LOCAL_MAX_DIST_M = 5.0  #: a local result farther than this falls back to the global search
 _LC_A_MAX = 0.75  # lane-change amplitude bound: peak heading 2·A = 1.5 rad
 SEGMENT_TYPES = ("arc", "lane_change", "slalom", "straight")
@@ -62,9 +67,8 @@ class Gust:
     toward_rad: float
 
 
-@dataclass(frozen=True)
-class Projection:
-    """Foot point of a query point on the centre line.
+class Projection(NamedTuple):
+    """Foot point of a query point on the centre line (an immutable record).
 
     ``dy_m`` is the signed cross-track error, + to the left looking along increasing s;
     ``index`` is the polyline segment [index, index + 1] holding the foot point.
@@ -259,19 +263,21 @@ class Track:
         object.__setattr__(self, "_nx", -np.sin(arrays[3]))  # unit left normal
         object.__setattr__(self, "_ny", np.cos(arrays[3]))
         object.__setattr__(self, "_starts", [r.s_start_m for r in self.regions])
+        object.__setattr__(self, "_names", [r.name for r in self.regions])
         object.__setattr__(self, "_mu", np.array([r.mu for r in self.regions]))
-        # Python-float copies for the scalar projection (numpy scalar indexing is slow).
-        cols = (arrays[0], arrays[1], arrays[2], self._nx, self._ny, arrays[3], arrays[4])
-        object.__setattr__(self, "_cols", tuple(a.tolist() for a in cols))
-        # Per-segment terms of ``_refine_one`` that depend on the samples only, computed
-        # once by the very operations it used to repeat per call (same floats).
-        x, y, nx, ny = arrays[1], arrays[2], self._nx, self._ny
-        dpx, dpy, dnx, dny = np.diff(x), np.diff(y), np.diff(nx), np.diff(ny)
-        seg = (dpx, dpy, dnx, dny, dpx * dny - dpy * dnx, nx[:-1] * dpy - ny[:-1] * dpx)
-        object.__setattr__(self, "_seg", tuple(a.tolist() for a in seg))
-        object.__setattr__(self, "_gust_terms", tuple(
-            (g.peak_speed_mps, g.s_center_m, g.decay_length_m, math.cos(g.toward_rad),
-             math.sin(g.toward_rad)) for g in self.gusts))
+        # The sample rows the foot-point functions read (common.projection.COLUMNS), padded
+        # at both ends with rows far away from any query point, so that every window of
+        # ``project`` is a plain slice; row i + _PAD is sample i.
+        table = np.column_stack((arrays[0], arrays[1], arrays[2], self._nx, self._ny,
+                                 arrays[3], arrays[4]))
+        far = np.full((_PAD, _pj.ROW), _FAR_M)
+        table = np.concatenate((far, table, far))
+        table.flags.writeable = False
+        object.__setattr__(self, "_table", table)
+        object.__setattr__(self, "_table_flat", table.ravel())
+        object.__setattr__(self, "_local", None)  # compiled on the first ``project``
+        # writable copies for np.interp, which copies a read-only array on every call
+        object.__setattr__(self, "_interp", tuple(a.copy() for a in arrays))
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -396,30 +402,12 @@ class Track:
     def pose_at(self, s_m):
         """(x_m, y_m, heading_rad, curvature_1pm) at arc length s, clipped to [0, length].
 
-        Vectorised (arrays in, arrays out); linear interpolation of the samples. A scalar
-        (float or int) gets floats: ``np.interp``'s arithmetic done in Python floats (the
-        human model calls this at 30 Hz; four ``np.interp`` calls cost ~10 µs).
+        Linear interpolation of the samples (``np.interp``); arrays in, arrays out, and a
+        scalar in, floats out.
         """
-        if type(s_m) is float or type(s_m) is int:
-            return self._pose_at_one(float(s_m))
-        return tuple(np.interp(s_m, self.s_m, a)
-                     for a in (self.x_m, self.y_m, self.heading_rad, self.curvature_1pm))
-
-    def _pose_at_one(self, s: float) -> tuple[float, float, float, float]:
-        """Scalar twin of :meth:`pose_at`, the same numbers as ``np.interp``: the end
-        values outside [s_0, s_end] (and at s_end), else slope·(s − s_j) + f_j with the
-        slope (f_{j+1} − f_j)/(s_{j+1} − s_j) on the sample interval holding s."""
-        s_l, x_l, y_l, _, _, h_l, k_l = self._cols
-        cols = (x_l, y_l, h_l, k_l)
-        if s != s:  # NaN, as np.interp gives it
-            return (math.nan,) * 4
-        if s <= s_l[0]:
-            return tuple(c[0] for c in cols)
-        if s >= s_l[-1]:
-            return tuple(c[-1] for c in cols)
-        j = bisect.bisect_right(s_l, s) - 1
-        ds, d = s_l[j + 1] - s_l[j], s - s_l[j]
-        return tuple((c[j + 1] - c[j]) / ds * d + c[j] for c in cols)
+        s, *cols = self._interp
+        pose = tuple(np.interp(s_m, s, a) for a in cols)
+        return tuple(float(v) for v in pose) if np.ndim(s_m) == 0 else pose
 
     def region_index(self, s_m) -> np.ndarray:
         """Index into ``regions`` for each s; -1 outside [0, length]."""
@@ -433,20 +421,11 @@ class Track:
 
     def mu_at(self, s_m):
         """Road friction μ at s (clipped to [0, length]), float or array like s."""
-        if isinstance(s_m, float | int):  # scalar fast path (the vehicle calls this at 100 Hz)
-            k = max(bisect.bisect_right(self._starts, s_m) - 1, 0)
-            return self.regions[k].mu
         idx = self.region_index(np.clip(s_m, self.s_m[0], self.s_m[-1]))
         return _scalar_or_array(self._mu[idx], s_m)
 
     def wind_at(self, s_m):
         """Global-frame wind velocity (wx_mps, wy_mps) at s: sum of all gusts."""
-        if isinstance(s_m, float | int):  # scalar fast path
-            wx = wy = 0.0
-            for peak, center, decay, cos_t, sin_t in self._gust_terms:
-                w = peak * math.exp(-abs(s_m - center) / decay)
-                wx, wy = wx + w * cos_t, wy + w * sin_t
-            return wx, wy
         s = np.asarray(s_m, dtype=float)
         wx, wy = np.zeros_like(s), np.zeros_like(s)
         for g in self.gusts:
@@ -455,36 +434,6 @@ class Track:
         return _scalar_or_array(wx, s_m), _scalar_or_array(wy, s_m)
 
     # -- projection ---------------------------------------------------------------------
-    def _refine(self, qx: np.ndarray, qy: np.ndarray, k: np.ndarray):
-        """Foot points on the polyline near samples k (arrays); returns (j, t, dy).
-
-        On segment j the foot p(t) = p_j + t·Δp satisfies q − p(t) ∥ n(t) = n_j + t·Δn,
-        a quadratic a·t² + b·t + c = 0 in t; its small root is taken in the stable form
-        t = −2c / (b + sign(b)·√(b² − 4ac)). Segments j = k−2 … k+1 are tried; a root in
-        [0, 1] wins, the nearest clipped foot otherwise (beyond the track ends).
-        """
-        x, y, nx, ny = self.x_m, self.y_m, self._nx, self._ny
-        j = np.clip(k[:, None] + np.arange(-2, 2), 0, x.size - 2)
-        px, py, nx0, ny0 = x[j], y[j], nx[j], ny[j]
-        dpx, dpy, dnx, dny = x[j + 1] - px, y[j + 1] - py, nx[j + 1] - nx0, ny[j + 1] - ny0
-        rx, ry = qx[:, None] - px, qy[:, None] - py
-        a = dpx * dny - dpy * dnx
-        b = dnx * ry - dny * rx - (nx0 * dpy - ny0 * dpx)
-        c = nx0 * ry - ny0 * rx
-        disc = b * b - 4 * a * c
-        with np.errstate(divide="ignore", invalid="ignore"):  # only far beyond R: b ≈ 0
-            t = -2 * c / (b + np.copysign(np.sqrt(np.maximum(disc, 0.0)), b))
-        valid = (disc >= 0) & (t >= -1e-9) & (t <= 1 + 1e-9)
-        t = np.clip(np.where(np.isfinite(t), t, 0.0), 0.0, 1.0)
-        ex, ey = rx - t * dpx, ry - t * dpy
-        d2 = ex * ex + ey * ey
-        best = np.argmin(np.where(valid, d2, d2 + 1e12), axis=1)
-        rows = np.arange(best.size)
-        jb, tb = j[rows, best], t[rows, best]
-        mx, my = nx0[rows, best] + tb * dnx[rows, best], ny0[rows, best] + tb * dny[rows, best]
-        dy = (ex[rows, best] * mx + ey[rows, best] * my) / np.hypot(mx, my)
-        return jb, tb, dy
-
     def project(self, x_m: float, y_m: float, hint: int | None = None) -> Projection:
         """Project one point on the centre line.
 
@@ -494,63 +443,107 @@ class Track:
         result equals the global one unless the track comes within ~2·LOCAL_MAX_DIST_M of
         itself).
         """
-        if not (math.isfinite(x_m) and math.isfinite(y_m)):
-            raise ValueError(f"project: non-finite point ({x_m}, {y_m})")
-        k = None
-        n = self.s_m.size
-        if hint is not None:
-            h = min(max(int(hint), 0), n - 1)
-            lo, hi = max(0, h - LOCAL_WINDOW), min(n, h + LOCAL_WINDOW + 2)
-            d2 = (self.x_m[lo:hi] - x_m) ** 2 + (self.y_m[lo:hi] - y_m) ** 2
-            i = int(d2.argmin())  # the method: np.argmin's wrapper costs ~1 µs
-            edge = (i == 0 and lo > 0) or (i == hi - lo - 1 and hi < n)
-            if not edge and d2[i] <= LOCAL_MAX_DIST_M**2:
-                k = lo + i
-        if k is None:
-            k = int(self._tree.query((x_m, y_m))[1])
-        j, t, dy = self._refine_one(float(x_m), float(y_m), k)
-        s_l, x_l, y_l, _, _, h_l, k_l = self._cols
-        s = s_l[j] + t * (s_l[j + 1] - s_l[j])
-        region = self.regions[bisect.bisect_right(self._starts, s) - 1].name
-        return Projection(s, dy, x_l[j] + t * (x_l[j + 1] - x_l[j]),
-                          y_l[j] + t * (y_l[j + 1] - y_l[j]),
-                          h_l[j] + t * (h_l[j + 1] - h_l[j]),
-                          k_l[j] + t * (k_l[j + 1] - k_l[j]), j, region)
+        if self._local is None:  # the compiled function is shared by all tracks
+            object.__setattr__(self, "_local", Locator(self, _pj.local_function(
+                LOCAL_WINDOW, LOCAL_MAX_DIST_M), windowed=True))
+        return self.projection_of(self._local(x_m, y_m, hint))
 
-    def _refine_one(self, qx: float, qy: float, k: int) -> tuple[int, float, float]:
-        """Scalar twin of ``_refine`` in plain floats (≈ 8× faster for one point)."""
-        _, x, y, nx, ny, _, _ = self._cols
-        dpx_l, dpy_l, dnx_l, dny_l, a_l, b0_l = self._seg
-        best = None
-        # (conditional expressions stand for max(v, 0.0) and min(v, 1.0) with their exact
-        # semantics, the first argument unless the other is strictly beyond it)
-        last = len(x) - 2
-        for j in range(k - 2 if k > 2 else 0, (last if last < k + 1 else k + 1) + 1):
-            dpx, dpy = dpx_l[j], dpy_l[j]
-            rx, ry = qx - x[j], qy - y[j]
-            b = dnx_l[j] * ry - dny_l[j] * rx - b0_l[j]
-            c = nx[j] * ry - ny[j] * rx
-            disc = b * b - 4 * a_l[j] * c
-            den = b + math.copysign(math.sqrt(0.0 if 0.0 > disc else disc), b)
-            if den != 0:  # finite inputs: t is not NaN here
-                t = -2 * c / den
-                valid = disc >= 0 and -1e-9 <= t <= 1 + 1e-9
-                t = 0.0 if 0.0 > t else t
-                t = 1.0 if 1.0 < t else t
-            else:  # no root: the segment start, never valid
-                t, valid = 0.0, False
-            ex, ey = rx - t * dpx, ry - t * dpy
-            d2 = ex * ex + ey * ey
-            score = d2 if valid else d2 + 1e12
-            if best is None or score < best:
-                best, jb, tb, exb, eyb = score, j, t, ex, ey
-        mx, my = nx[jb] + tb * dnx_l[jb], ny[jb] + tb * dny_l[jb]
-        return jb, tb, (exb * mx + eyb * my) / math.hypot(mx, my)
+    def projection_of(self, out: list[float]) -> Projection:
+        """The :class:`Projection` of a foot-point function's output (layout ``Out``)."""
+        s = out[5]
+        return Projection(s, out[4], out[6], out[7], out[8], out[9], int(out[2]),
+                          self._names[bisect.bisect_right(self._starts, s) - 1])
+
+    def window_expr(self, h):
+        """The window rows of :func:`common.projection.local_function` for sample h (a
+        CasADi MX scalar) with this track's samples as constants, and n."""
+        import casadi as ca
+
+        first = (h - LOCAL_WINDOW - 2 + _PAD) * _pj.ROW
+        count = _pj.window_rows(LOCAL_WINDOW) * _pj.ROW
+        table = ca.MX(ca.DM(self._table_flat))
+        return table[first + ca.DM(list(range(count)))], float(self.s_m.size)
 
     def project_many(self, xs_m, ys_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised global projection: arrays (s_m, dy_m, index) for whole runs."""
         qx, qy = np.asarray(xs_m, dtype=float).ravel(), np.asarray(ys_m, dtype=float).ravel()
-        k = self._tree.query(np.column_stack((qx, qy)))[1]
-        j, t, dy = self._refine(qx, qy, np.asarray(k))
-        s = self.s_m[j] + t * (self.s_m[j + 1] - self.s_m[j])
-        return s, dy, j
+        if qx.size == 0:
+            return np.zeros(0), np.zeros(0), np.zeros(0, dtype=int)
+        k = np.asarray(self._tree.query(np.column_stack((qx, qy)))[1])
+        rows = self._table[(k + _PAD - 2)[:, None] + np.arange(_pj.BLOCK)]
+        fun = _compiled(_pj.foot_function()).map(qx.size)
+        out = np.asarray(fun(np.vstack((qx, qy)), rows.reshape(qx.size, -1).T, k[None, :],
+                             float(self.s_m.size)))
+        return out[_pj.Out.S], out[_pj.Out.DY], out[_pj.Out.INDEX].astype(int)
+
+
+_PAD = LOCAL_WINDOW + 4  # padding rows at each end of Track._table (whole windows)
+_FAR_M = 1e150  # coordinate of a padding row: farther than any query point
+
+
+def _compiled(fun):
+    from common.casadi_cache import FAST_FLAGS, compile_cached
+
+    return compile_cached(fun, flags=FAST_FLAGS)
+
+
+class Locator:
+    """Calls a compiled local-projection function for one query point at a time.
+
+    ``fun`` is :func:`common.projection.local_function` (``windowed``: this object stages
+    the window rows from the track's samples) or a function of one parameter vector
+    ``(q_x, q_y, h, forced, *extra)`` whose window comes from :meth:`Track.window_expr`;
+    its first output follows the layout :class:`common.projection.Out`. When the local
+    search reports failure it calls again with the global (k-d tree) nearest sample.
+    Holds the function's buffers: not for concurrent use from several threads.
+    """
+
+    def __init__(self, track: Track, fun, windowed: bool = False):
+        fun = _compiled(fun)
+        self.track = track
+        self._n = track.s_m.size
+        self._buf, self._eval = fun.buffer()
+        # the parameter vector and the outputs as array.array: its item access is the
+        # cheapest from Python; the buffer reads and writes them in place
+        self._p = array("d", bytes(8 * fun.nnz_in(0)))
+        self._buf.set_arg(0, memoryview(self._p))
+        self.outputs = [array("d", bytes(8 * fun.nnz_out(i))) for i in range(fun.n_out())]
+        for i, o in enumerate(self.outputs):
+            self._buf.set_res(i, memoryview(o))
+        self._win = None
+        if windowed:
+            self._rows = _pj.window_rows(LOCAL_WINDOW) * _pj.ROW
+            self._win = np.zeros(self._rows)
+            self._n_in = np.array([float(self._n)])
+            self._buf.set_arg(1, memoryview(self._win))
+            self._buf.set_arg(2, memoryview(self._n_in))
+
+    def __call__(self, x_m: float, y_m: float, hint: int | None = None,
+                 *extra: float) -> list[float]:
+        """The first output as a list of floats (the others stay in ``outputs``);
+        ``extra`` fills the parameter vector after (q_x, q_y, h, forced)."""
+        if not (math.isfinite(x_m) and math.isfinite(y_m)):
+            raise ValueError(f"project: non-finite point ({x_m}, {y_m})")
+        p = self._p
+        p[0], p[1] = x_m, y_m
+        for i, v in enumerate(extra, 4):
+            p[i] = v
+        if hint is None:
+            p[2], p[3] = self._global(x_m, y_m), 1.0
+        else:
+            h, n = int(hint), self._n
+            p[2], p[3] = (h if h < n else n - 1) if h > 0 else 0, 0.0
+        self._evaluate()
+        if not self.outputs[0][_pj.Out.OK]:
+            p[2], p[3] = self._global(x_m, y_m), 1.0
+            self._evaluate()
+        return self.outputs[0].tolist()
+
+    def _global(self, x_m: float, y_m: float) -> int:
+        return int(self.track._tree.query((x_m, y_m))[1])
+
+    def _evaluate(self) -> None:
+        if self._win is not None:
+            first = (int(self._p[2]) - LOCAL_WINDOW - 2 + _PAD) * _pj.ROW
+            self._win[:] = self.track._table_flat[first:first + self._rows]
+        self._eval()

@@ -74,9 +74,9 @@ def test_window_errors_cancel_drift_and_see_gain():
     assert len(window_errors(x[:10], y[:10], yaw[:10], x[:10], y[:10], yaw[:10], 30)[0]) == 0
 
 
-def test_environment_equals_the_track_queries_exactly():
-    # RoadEnvironment inlines the scalar lookups: the same numbers as project, mu_at per
-    # wheel (CG arc length + wheel offset along the track) and wind_at, bit for bit
+def test_environment_agrees_with_the_track_queries():
+    # the compiled μ(s) and w(s) against the track's numpy queries, per wheel at the CG's
+    # arc length plus the wheel's offset along the track; the projection is Track.project's
     from vehicle_side.plant import Geometry, S
 
     p = VehicleParams()
@@ -86,14 +86,39 @@ def test_environment_equals_the_track_queries_exactly():
     hint = None
     for s in np.sort(rng.uniform(0.0, TRACK.length_m, 300)):
         x, y, h, _ = TRACK.pose_at(s)
-        state = initial_state(6.0, float(x) + rng.normal(0, 1.0), float(y) + rng.normal(0, 1.0),
-                              float(h) + rng.normal(0, 0.3))
-        env, proj = env_of(state, hint)
+        state = initial_state(6.0, x + rng.normal(0, 1.0), y + rng.normal(0, 1.0),
+                              h + rng.normal(0, 0.3))
+        env, proj = env_of(state if s < 200 else state.tolist(), hint)
         ref = TRACK.project(float(state[S.X]), float(state[S.Y]), hint)
         assert proj == ref
         rel = float(state[S.YAW]) - ref.heading_rad
         c, sn = math.cos(rel), math.sin(rel)
         mu = [TRACK.mu_at(ref.s_m + wx * c - wy * sn) for wx, wy in zip(geo.x, geo.y,
                                                                            strict=True)]
-        np.testing.assert_array_equal(env, [*mu, *TRACK.wind_at(ref.s_m)])
+        np.testing.assert_array_equal(env[:4], mu)
+        np.testing.assert_allclose(env[4:], TRACK.wind_at(ref.s_m), rtol=1e-12, atol=1e-15)
         hint = proj.index
+
+
+def test_mu_and_wind_expressions_are_the_tracks_functions():
+    import casadi as ca
+
+    from vehicle_side.environment import mu_expr, wind_expr
+
+    s = ca.SX.sym("s")
+    fun = ca.Function("f", [s], [mu_expr(TRACK, s), *wind_expr(TRACK, s)])
+    starts = np.array([r.s_start_m for r in TRACK.regions])
+    qs = np.concatenate((starts, np.nextafter(starts, -np.inf), np.nextafter(starts, np.inf),
+                         np.linspace(-1.0, TRACK.length_m + 1.0, 500)))
+    mu, wx, wy = (np.asarray(v).ravel() for v in fun.map(qs.size)(qs[None, :]))
+    np.testing.assert_array_equal(mu, TRACK.mu_at(qs))  # a region starts at its s_start_m
+    np.testing.assert_allclose(np.vstack((wx, wy)), TRACK.wind_at(qs), rtol=1e-12, atol=1e-15)
+
+
+def test_environment_returns_a_fresh_vector():
+    env_of = RoadEnvironment(TRACK)
+    a, _ = env_of(initial_state(6.0, 1.0, 0.0, 0.0))
+    b, _ = env_of(initial_state(6.0, 200.0, 40.0, 0.0))
+    assert a is not b and not np.shares_memory(a, b)
+    a2, _ = env_of(initial_state(6.0, 1.0, 0.0, 0.0))
+    np.testing.assert_array_equal(a, a2)

@@ -237,12 +237,17 @@ def test_sensor_truth():
 
 
 @pytest.mark.parametrize("n", range(len(NOISE_SETS)))
-def test_one_sample_path_equals_array_path(n):
-    # measure() of one float64 (4,) sample takes a plain-float path: same bits, same draws
+def test_one_sample_is_the_table_formula_plus_noise(n):
+    # Table tab:worstCaseScenarios written out per channel, with the noise of a generator
+    # seeded alike: std · standard_normal(4) per sample, in Meas order
     cfg = noise_set(n)
     truth = np.random.default_rng(n).uniform(-3.0, 10.0, size=(50, 4))
-    rng_a, rng_b = np.random.default_rng(9), np.random.default_rng(9)
-    one = np.array([measure(row.copy(), cfg, rng_a) for row in truth])
-    arr = np.array([measure(row[None, :], cfg, rng_b)[0] for row in truth])
-    np.testing.assert_array_equal(one, arr)
-    assert rng_a.standard_normal() == rng_b.standard_normal()
+    rng, ref_rng = np.random.default_rng(9), np.random.default_rng(9)
+    c, s = math.cos(cfg.imu_tilt_rad), math.sin(cfg.imu_tilt_rad)
+    for ay, r, vx, d in truth.tolist():
+        z = measure(np.array([ay, r, vx, d]), cfg, rng)
+        noise = (np.asarray(cfg.std) * ref_rng.standard_normal(4) if cfg.gaussian
+                 else np.zeros(4))
+        want = np.array([ay * c - 9.8 * s, r * c, cfg.speed_gain * vx, d + cfg.steer_bias_rad])
+        np.testing.assert_allclose(z, want + noise, rtol=0, atol=1e-12)
+    assert rng.standard_normal() == ref_rng.standard_normal()

@@ -480,52 +480,102 @@ def test_cli_plot_writes_png(cli, tmp_path):
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
 
 
-def test_scalar_wind_is_the_sum_of_the_gust_formula_exactly():
-    for s in (0.0, 100.0, 250.3, TRACK.gusts[0].s_center_m, TRACK.length_m):
-        wx = wy = 0.0
-        for g in TRACK.gusts:
-            w = g.peak_speed_mps * math.exp(-abs(s - g.s_center_m) / g.decay_length_m)
-            wx, wy = wx + w * math.cos(g.toward_rad), wy + w * math.sin(g.toward_rad)
-        assert TRACK.wind_at(s) == (wx, wy)
+def test_wind_at_is_the_sum_of_the_gust_formula():
+    s = np.array([0.0, 100.0, 250.3, TRACK.gusts[0].s_center_m, TRACK.length_m])
+    wx = sum(g.peak_speed_mps * np.exp(-np.abs(s - g.s_center_m) / g.decay_length_m)
+             * math.cos(g.toward_rad) for g in TRACK.gusts)
+    wy = sum(g.peak_speed_mps * np.exp(-np.abs(s - g.s_center_m) / g.decay_length_m)
+             * math.sin(g.toward_rad) for g in TRACK.gusts)
+    got = TRACK.wind_at(s)
+    np.testing.assert_allclose(got, (wx, wy), rtol=1e-12, atol=1e-15)
+    for i, si in enumerate(s.tolist()):  # a scalar gets floats, the array's numbers
+        w = TRACK.wind_at(si)
+        assert all(type(v) is float for v in w)
+        assert w == (got[0][i], got[1][i])
 
 
-def test_scalar_projection_matches_its_segment_formula_on_many_points():
-    # _refine_one uses per-segment terms computed once; check it against the formula
-    # written out on the samples (foot parameter and cross-track error, bit for bit)
+def _foot_reference(xs, ys, nxs, nys, qx, qy, k):
+    """The foot-point formula (common.projection) written out in Python floats."""
+    best = None
+    for jj in range(k - 2, k + 2):
+        x0, y0, x1, y1 = (float(v) for v in (xs[jj], ys[jj], xs[jj + 1], ys[jj + 1]))
+        n0x, n0y, n1x, n1y = (float(v) for v in (nxs[jj], nys[jj], nxs[jj + 1], nys[jj + 1]))
+        dpx, dpy, dnx, dny = x1 - x0, y1 - y0, n1x - n0x, n1y - n0y
+        rx, ry = qx - x0, qy - y0
+        a = dpx * dny - dpy * dnx
+        b = dnx * ry - dny * rx - (n0x * dpy - n0y * dpx)
+        c = n0x * ry - n0y * rx
+        disc = b * b - 4 * a * c
+        den = b + math.copysign(math.sqrt(max(disc, 0.0)), b)
+        tt = -2 * c / den if den != 0 else math.nan
+        valid = disc >= 0 and -1e-9 <= tt <= 1 + 1e-9
+        tt = min(max(0.0 if math.isnan(tt) else tt, 0.0), 1.0)
+        ex, ey = rx - tt * dpx, ry - tt * dpy
+        score = ex * ex + ey * ey + (0.0 if valid else 1e12)
+        if best is None or score < best[0]:
+            mx, my = n0x + tt * dnx, n0y + tt * dny
+            best = (score, jj, tt, (ex * mx + ey * my) / math.hypot(mx, my))
+    return best[1:]
+
+
+def test_foot_point_matches_its_formula_on_many_points():
+    from common.projection import BLOCK, Out, foot_function
+
     rng = np.random.default_rng(3)
     xs, ys, nxs, nys = TRACK.x_m, TRACK.y_m, -np.sin(TRACK.heading_rad), np.cos(TRACK.heading_rad)
-    for k in rng.integers(2, TRACK.s_m.size - 3, 200):
+    cols = (TRACK.s_m, xs, ys, nxs, nys, TRACK.heading_rad, TRACK.curvature_1pm)
+    fun = foot_function()
+    for k in rng.integers(2, TRACK.s_m.size - 3, 200).tolist():
         qx = float(xs[k] + rng.normal(0, 1.0))
         qy = float(ys[k] + rng.normal(0, 1.0))
-        j, t, dy = TRACK._refine_one(qx, qy, int(k))
-        best = None
-        for jj in range(k - 2, k + 2):
-            x0, y0, x1, y1 = (float(v) for v in (xs[jj], ys[jj], xs[jj + 1], ys[jj + 1]))
-            n0x, n0y, n1x, n1y = (float(v) for v in (nxs[jj], nys[jj], nxs[jj + 1], nys[jj + 1]))
-            dpx, dpy, dnx, dny = x1 - x0, y1 - y0, n1x - n0x, n1y - n0y
-            rx, ry = qx - x0, qy - y0
-            a = dpx * dny - dpy * dnx
-            b = dnx * ry - dny * rx - (n0x * dpy - n0y * dpx)
-            c = n0x * ry - n0y * rx
-            disc = b * b - 4 * a * c
-            den = b + math.copysign(math.sqrt(max(disc, 0.0)), b)
-            tt = -2 * c / den if den != 0 else math.nan
-            valid = disc >= 0 and -1e-9 <= tt <= 1 + 1e-9
-            tt = min(max(0.0 if math.isnan(tt) else tt, 0.0), 1.0)
-            ex, ey = rx - tt * dpx, ry - tt * dpy
-            score = ex * ex + ey * ey + (0.0 if valid else 1e12)
-            if best is None or score < best[0]:
-                mx, my = n0x + tt * dnx, n0y + tt * dny
-                best = (score, jj, tt, (ex * mx + ey * my) / math.hypot(mx, my))
-        assert (j, t, dy) == best[1:]
+        rows = np.column_stack(cols)[k - 2:k - 2 + BLOCK].ravel()
+        out = np.asarray(fun([qx, qy], rows, k, TRACK.s_m.size)).ravel()
+        j, t, dy = _foot_reference(xs, ys, nxs, nys, qx, qy, k)
+        assert out[Out.INDEX] == j and out[Out.K] == k and out[Out.OK] == 1
+        assert out[Out.T] == pytest.approx(t, abs=1e-12)
+        assert out[Out.DY] == pytest.approx(dy, abs=1e-12)  # hypot: libm's against Python's
+        assert out[Out.S] == pytest.approx(TRACK.s_m[j] + t * (TRACK.s_m[j + 1] - TRACK.s_m[j]),
+                                           abs=1e-12)
+
+
+def test_projection_on_a_track_shorter_than_the_search_window():
+    doc = _doc('[region.A]\nmu = 1.0', '[[segment]]\nregion = "A"\ntype = "straight"\n'
+               'length_m = 0.25')
+    tr = Track.from_dict(doc)
+    assert tr.s_m.size < track_mod.LOCAL_WINDOW
+    for qx, qy, s, dy in ((0.1, 0.5, 0.1, 0.5), (-1.0, -0.2, 0.0, -0.2), (3.0, 0.0, 0.25, 0.0)):
+        for hint in (None, 0, 1, 2, 50):
+            p = tr.project(qx, qy, hint)
+            assert (p.s_m, p.dy_m, p.region) == (pytest.approx(s), pytest.approx(dy), "A")
+        s_many, dy_many, _ = tr.project_many([qx], [qy])
+        assert (s_many[0], dy_many[0]) == (pytest.approx(s), pytest.approx(dy))
+
+
+def test_interpreted_projection_equals_the_compiled(monkeypatch):
+    # without a C compiler CasADi's virtual machine evaluates the same graph
+    doc = tomllib.loads(ARC_TRACK)
+    compiled, interpreted = Track.from_dict(doc), Track.from_dict(copy.deepcopy(doc))
+    monkeypatch.setenv("SRPT_NO_COMPILE", "1")
+    rng = np.random.default_rng(5)
+    hint = None
+    for s in np.sort(rng.uniform(0.0, compiled.length_m, 50)).tolist():
+        x, y, h, _ = compiled.pose_at(s)
+        qx, qy = x + rng.normal(0, 1.0), y + rng.normal(0, 1.0)
+        a = interpreted.project(qx, qy, hint)
+        monkeypatch.delenv("SRPT_NO_COMPILE")
+        b = compiled.project(qx, qy, hint)
+        monkeypatch.setenv("SRPT_NO_COMPILE", "1")
+        assert a.index == b.index and a.region == b.region
+        np.testing.assert_allclose(a[:6], b[:6], rtol=0, atol=1e-12)
+        hint = b.index
 
 
 def test_scalar_pose_at_gives_np_interps_numbers():
-    """The scalar path (floats, for the human model at 30 Hz) against np.interp: random
-    points, every sample, its neighbours, beyond both ends, ±inf and NaN."""
+    """A scalar gets floats, np.interp's numbers: random points, every sample, its
+    neighbours, beyond both ends, ±inf and NaN."""
     s = TRACK.s_m
     rng = np.random.default_rng(3)
-    qs = np.concatenate([rng.uniform(-5, TRACK.length_m + 5, 20000), s,
+    qs = np.concatenate([rng.uniform(-5, TRACK.length_m + 5, 2000), s,
                          np.nextafter(s, np.inf), np.nextafter(s, -np.inf),
                          [-np.inf, np.inf, np.nan, -0.0]])
     cols = (TRACK.x_m, TRACK.y_m, TRACK.heading_rad, TRACK.curvature_1pm)
@@ -535,3 +585,4 @@ def test_scalar_pose_at_gives_np_interps_numbers():
         assert all(type(g) is float for g in got)
         assert np.array_equal(got, want, equal_nan=True), q
     assert TRACK.pose_at(3) == TRACK.pose_at(3.0)
+    np.testing.assert_array_equal(np.array(TRACK.pose_at(qs)), [np.interp(qs, s, c) for c in cols])

@@ -5,32 +5,79 @@ inputs (:class:`vehicle_side.plant.E`); this module computes them from the track
 μ and crosswind gusts. A wheel's arc length is the CG's projected arc length plus the
 wheel's offset along the track direction, exact on straights and within a few centimetres
 on the course's arcs (R ≥ 8 m), which is far below the region lengths.
+
+μ(s) and the gust profile w(s) are CasADi expressions of the track's data, compiled
+together with the CG's projection (:mod:`common.projection`) into one function: per tick
+Python stages the CG's position and the window rows and makes one call.
+:meth:`common.track.Track.mu_at` and :meth:`~common.track.Track.wind_at` are the same
+functions in numpy, for plots and checks.
 """
 
 from __future__ import annotations
 
 import math
-from bisect import bisect_right
 
+import casadi as ca
 import numpy as np
 
-from common.track import Projection, Track
+from common import projection
+from common.track import LOCAL_MAX_DIST_M, LOCAL_WINDOW, Locator, Projection, Track
 from vehicle_side.params import VehicleParams
 from vehicle_side.plant import Geometry, S
 
 _XY_YAW = [int(S.X), int(S.Y), int(S.YAW)]
 
 
+def mu_expr(track: Track, s):
+    """Road friction μ at arc length s as a CasADi expression: the region holding s
+    (a region starts at its ``s_start_m``; before the first, the first region's μ)."""
+    mu = track.regions[0].mu
+    for r in track.regions[1:]:
+        mu = ca.if_else(s >= r.s_start_m, r.mu, mu)
+    return mu
+
+
+def wind_expr(track: Track, s):
+    """Global wind velocity (w_x, w_y) at s as CasADi expressions: the sum of the track's
+    Chinese-hat gusts, w(s) = w_peak · exp(−|s − s_c| / L_g) towards ``toward_rad``."""
+    wx = wy = 0.0
+    for g in track.gusts:
+        w = g.peak_speed_mps * ca.exp(-ca.fabs(s - g.s_center_m) / g.decay_length_m)
+        wx, wy = wx + w * math.cos(g.toward_rad), wy + w * math.sin(g.toward_rad)
+    return wx, wy
+
+
+def environment_function(track: Track, params: VehicleParams) -> ca.Function:
+    """MX Function ``p[N_PARAMS + 1] -> (proj[N_OUT], env[N_ENV])`` for one track and car.
+
+    ``p`` is the parameter vector of :func:`common.projection.local_function` with the
+    CG's yaw appended; the window rows are the track's samples, held as constants
+    (:meth:`~common.track.Track.window_expr`). ``proj`` is the CG's projection, ``env``
+    the plant's environment vector (layout :class:`vehicle_side.plant.E`) at it.
+    """
+    n_p = projection.N_PARAMS
+    p = ca.MX.sym("p", n_p + 1)
+    win, n = track.window_expr(p[2])
+    proj = projection.local_function(LOCAL_WINDOW, LOCAL_MAX_DIST_M)(p[:n_p], win, n)
+    # the environment from the projection, as SX (one flat C function)
+    ps, yaw = ca.SX.sym("proj", projection.N_OUT), ca.SX.sym("yaw")
+    s_cg = ps[projection.Out.S]
+    rel = yaw - ps[projection.Out.HEADING]
+    c, s = ca.cos(rel), ca.sin(rel)
+    geo = Geometry.of(params)
+    mu = [mu_expr(track, s_cg + x * c - y * s) for x, y in zip(geo.x, geo.y, strict=True)]
+    env = ca.Function("road_env_of", [ps, yaw], [ca.vertcat(*mu, *wind_expr(track, s_cg))])
+    return ca.Function("road_environment", [p], [proj, env(proj, p[n_p])], ["p"],
+                       ["proj", "env"])
+
+
 class RoadEnvironment:
-    """Environment lookup for one car on one track; holds geometry only, no state."""
+    """Environment lookup for one car on one track; holds compiled code only, no state."""
 
     def __init__(self, track: Track, params: VehicleParams | None = None):
         self.track = track
-        geo = Geometry.of(params or VehicleParams())
-        self._wheels = tuple(zip(geo.x, geo.y, strict=True))
-        # region starts and μ as plain lists: Track.mu_at's scalar lookup, inlined (100 Hz)
-        self._starts = [r.s_start_m for r in track.regions]
-        self._mu = [r.mu for r in track.regions]
+        self._locate = Locator(track, environment_function(track, params or VehicleParams()))
+        self._env = np.frombuffer(self._locate.outputs[1])
 
     def __call__(self, x: np.ndarray | list[float], hint: int | None = None
                  ) -> tuple[np.ndarray, Projection]:
@@ -39,21 +86,9 @@ class RoadEnvironment:
         ``x``: the plant state, an array or the list of its floats. Pass the previous
         projection's ``index`` as ``hint`` for a fast local search.
         """
-        track = self.track
         if type(x) is list:
             px, py, yaw = x[_XY_YAW[0]], x[_XY_YAW[1]], x[_XY_YAW[2]]
         else:
             px, py, yaw = x[_XY_YAW].tolist()
-        proj = track.project(px, py, hint)
-        s_cg = proj.s_m
-        rel = yaw - proj.heading_rad
-        c, s = math.cos(rel), math.sin(rel)
-        starts, mus = self._starts, self._mu
-        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = self._wheels
-        wx, wy = track.wind_at(s_cg)
-        return np.array([  # μ under each wheel, as track.mu_at(s_wheel)
-            mus[max(bisect_right(starts, s_cg + x0 * c - y0 * s) - 1, 0)],
-            mus[max(bisect_right(starts, s_cg + x1 * c - y1 * s) - 1, 0)],
-            mus[max(bisect_right(starts, s_cg + x2 * c - y2 * s) - 1, 0)],
-            mus[max(bisect_right(starts, s_cg + x3 * c - y3 * s) - 1, 0)],
-            wx, wy]), proj
+        proj = self._locate(px, py, hint, yaw)
+        return self._env.copy(), self.track.projection_of(proj)

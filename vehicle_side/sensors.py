@@ -123,6 +123,12 @@ class NoiseConfig:
             raise bad("imu_tilt_rad", "must satisfy |tilt| < pi/2")
         if self.cornering_stiffness_factor <= 0.0:
             raise bad("cornering_stiffness_factor", "must be > 0")
+        # deterministic_errors as z·scale + offset (Meas order), and the noise std devs
+        c, s = math.cos(self.imu_tilt_rad), math.sin(self.imu_tilt_rad)
+        object.__setattr__(self, "_scale", np.array([c, c, self.speed_gain, 1.0]))
+        object.__setattr__(self, "_offset", np.array([-G_TILT_MPS2 * s, 0.0, 0.0,
+                                                      self.steer_bias_rad]))
+        object.__setattr__(self, "_std", np.array(std))
 
 
 # Table tab:worstCaseScenarios: gainV = 1.05, bias delta = 0.5 deg, 3/6 deg tilt, C_over = 1.2.
@@ -159,7 +165,7 @@ def noise_set(n: int | str) -> NoiseConfig:
 
 
 def _as_meas_array(truth: SensorTruth | ArrayLike) -> np.ndarray:
-    z = truth.to_array() if isinstance(truth, SensorTruth) else np.array(truth, dtype=float)
+    z = truth.to_array() if isinstance(truth, SensorTruth) else np.asarray(truth, dtype=float)
     if z.ndim == 0 or z.shape[-1] != N_MEAS:
         raise ValueError(f"truth must have shape (..., {N_MEAS}), got {z.shape}")
     return z
@@ -184,13 +190,8 @@ def deterministic_errors(truth: SensorTruth | ArrayLike, cfg: NoiseConfig) -> np
     -------
     numpy.ndarray, same shape as ``truth`` (a new array; the input is not modified).
     """
-    z = _as_meas_array(truth)
-    c, s = math.cos(cfg.imu_tilt_rad), math.sin(cfg.imu_tilt_rad)
-    z[..., Meas.AY] = z[..., Meas.AY] * c - G_TILT_MPS2 * s
-    z[..., Meas.YAW_RATE] = z[..., Meas.YAW_RATE] * c
-    z[..., Meas.VX] = cfg.speed_gain * z[..., Meas.VX]
-    z[..., Meas.STEER] = z[..., Meas.STEER] + cfg.steer_bias_rad
-    return z
+    # per channel z·scale + offset: a_y·cos − 9.8·sin, ψ̇·cos, gain·V_x, δ + bias
+    return _as_meas_array(truth) * cfg._scale + cfg._offset
 
 
 def measure(
@@ -215,26 +216,10 @@ def measure(
     """
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-    if type(truth) is np.ndarray and truth.shape == (N_MEAS,) and truth.dtype == np.float64:
-        return _measure_one(truth.tolist(), cfg, rng)
     z = deterministic_errors(truth, cfg)
-    if cfg.gaussian:
-        # the very numbers of rng.normal(0, std, z.shape), at a fifth of its per-call cost
-        z += np.asarray(cfg.std) * rng.standard_normal(z.shape)
+    if cfg.gaussian:  # the numbers of rng.normal(0, std, z.shape), in one pass
+        z += cfg._std * rng.standard_normal(z.shape)
     return z
-
-
-def _measure_one(truth: list[float], cfg: NoiseConfig, rng: np.random.Generator) -> np.ndarray:
-    """``measure`` of one sample (the vehicle's 100 Hz call) in plain floats: the very
-    operations of the array path in the same order (bit-identical), at a third of its cost."""
-    ay, r, vx, d = truth
-    c, s = math.cos(cfg.imu_tilt_rad), math.sin(cfg.imu_tilt_rad)
-    ay, r, vx, d = ay * c - G_TILT_MPS2 * s, r * c, cfg.speed_gain * vx, d + cfg.steer_bias_rad
-    if cfg.gaussian:  # z + std * standard_normal, as the array path's in-place add
-        n0, n1, n2, n3 = rng.standard_normal(N_MEAS).tolist()
-        s0, s1, s2, s3 = cfg.std
-        ay, r, vx, d = ay + s0 * n0, r + s1 * n1, vx + s2 * n2, d + s3 * n3
-    return np.array([ay, r, vx, d])
 
 
 def R_matrix(cfg: NoiseConfig) -> np.ndarray:  # textbook symbol R
