@@ -32,18 +32,23 @@ import numpy as np
 TAU = 2.0 * math.pi
 
 
+def _wrap_one(a: float) -> float:
+    r = math.remainder(a, TAU)  # in [−π, π], exact
+    return r + TAU if r <= -math.pi else r
+
+
+_wrap_each = np.frompyfunc(_wrap_one, 1, 1)
+
+
 def wrap_angle(a):
     """Wrap an angle, rad, to (−π, π]; float in, float out, or an array elementwise.
 
-    The scalar path uses the exact IEEE remainder (``math.remainder``), so angles already
-    in (−π, π] come back bit-identical; −π maps to +π.
+    The exact IEEE remainder (``math.remainder``), so angles already in (−π, π] come
+    back bit-identical; −π maps to +π.
     """
     if np.ndim(a) == 0:
-        r = math.remainder(float(a), TAU)  # in [−π, π], exact
-        return r + TAU if r <= -math.pi else r
-    a = np.asarray(a, dtype=float)
-    r = math.pi - np.mod(math.pi - a, TAU)  # mod ∈ [0, 2π) ⇒ result ∈ (−π, π] ...
-    return np.where(r <= -math.pi, r + TAU, r)  # ... unless mod rounded up to 2π
+        return _wrap_one(float(a))
+    return _wrap_each(np.asarray(a, dtype=float)).astype(float)
 
 
 @dataclass(frozen=True)
@@ -59,18 +64,16 @@ class Pose2:
     yaw_rad: float
 
     def __post_init__(self) -> None:
-        x, y, yaw = self.x_m, self.y_m, self.yaw_rad
-        if type(x) is float and type(y) is float and type(yaw) is float and (
-                math.isfinite(x + y + yaw)):  # plain finite floats (a NaN or an inf, or
-            return  # a sum overflowing, go the long way): nothing to check or convert
         for name in ("x_m", "y_m", "yaw_rad"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer):
-                raise ValueError(f"Pose2.{name} must be a real number, got {v!r}")
-            v = float(v)
+            if type(v) is not float:  # store plain floats (not numpy scalars, not ints)
+                if isinstance(v, bool) or not isinstance(
+                        v, int | float | np.floating | np.integer):
+                    raise ValueError(f"Pose2.{name} must be a real number, got {v!r}")
+                v = float(v)
+                object.__setattr__(self, name, v)
             if not math.isfinite(v):
                 raise ValueError(f"Pose2.{name} must be finite, got {v}")
-            object.__setattr__(self, name, v)  # store plain floats (not numpy scalars)
 
     @classmethod
     def identity(cls) -> Pose2:

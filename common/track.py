@@ -279,6 +279,9 @@ class Track:
         # writable copies for np.interp, which copies a read-only array on every call
         object.__setattr__(self, "_interp", tuple(a.copy() for a in arrays))
 
+    def __getstate__(self) -> dict:  # pickle the data, not the compiled projection
+        return {**self.__dict__, "_local": None}
+
     # -- construction -------------------------------------------------------------------
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Track:
@@ -450,9 +453,9 @@ class Track:
 
     def projection_of(self, out: list[float]) -> Projection:
         """The :class:`Projection` of a foot-point function's output (layout ``Out``)."""
-        s = out[5]
-        return Projection(s, out[4], out[6], out[7], out[8], out[9], int(out[2]),
-                          self._names[bisect.bisect_right(self._starts, s) - 1])
+        s = out[5]  # layout Out: S, DY, X, Y, HEADING, CURVATURE, INDEX
+        return _new_tuple(Projection, (s, out[4], out[6], out[7], out[8], out[9], int(out[2]),
+                                       self._names[bisect.bisect_right(self._starts, s) - 1]))
 
     def window_expr(self, h):
         """The window rows of :func:`common.projection.local_function` for sample h (a
@@ -477,6 +480,7 @@ class Track:
         return out[_pj.Out.S], out[_pj.Out.DY], out[_pj.Out.INDEX].astype(int)
 
 
+_new_tuple = tuple.__new__  # Projection's fields in order, without its __new__'s frame
 _PAD = LOCAL_WINDOW + 4  # padding rows at each end of Track._table (whole windows)
 _FAR_M = 1e150  # coordinate of a padding row: farther than any query point
 
@@ -492,58 +496,60 @@ class Locator:
 
     ``fun`` is :func:`common.projection.local_function` (``windowed``: this object stages
     the window rows from the track's samples) or a function of one parameter vector
-    ``(q_x, q_y, h, forced, *extra)`` whose window comes from :meth:`Track.window_expr`;
-    its first output follows the layout :class:`common.projection.Out`. When the local
-    search reports failure it calls again with the global (k-d tree) nearest sample.
-    Holds the function's buffers: not for concurrent use from several threads.
+    ``(q_x, q_y, h, forced, *extra)`` whose window comes from :meth:`Track.window_expr`
+    (the caller sets the extra entries in ``params`` before the call); its first output
+    follows the layout :class:`common.projection.Out`. When the local search reports
+    failure it calls again with the global (k-d tree) nearest sample. Holds the
+    function's buffers: not for concurrent use from several threads.
     """
 
     def __init__(self, track: Track, fun, windowed: bool = False):
         fun = _compiled(fun)
         self.track = track
         self._n = track.s_m.size
+        self._last = self._n - 1
         self._buf, self._eval = fun.buffer()
-        # the parameter vector and the outputs as array.array: its item access is the
-        # cheapest from Python; the buffer reads and writes them in place
-        self._p = array("d", bytes(8 * fun.nnz_in(0)))
-        self._buf.set_arg(0, memoryview(self._p))
+        # the parameter vector and the outputs as array.array, whose item access is the
+        # cheapest from Python; the compiled code reads and writes them in place
+        self.params = array("d", bytes(8 * fun.nnz_in(0)))
+        self._buf.set_arg(0, memoryview(self.params))
         self.outputs = [array("d", bytes(8 * fun.nnz_out(i))) for i in range(fun.n_out())]
         for i, o in enumerate(self.outputs):
             self._buf.set_res(i, memoryview(o))
-        self._win = None
+        self._out = self.outputs[0]
         if windowed:
             self._rows = _pj.window_rows(LOCAL_WINDOW) * _pj.ROW
             self._win = np.zeros(self._rows)
             self._n_in = np.array([float(self._n)])
             self._buf.set_arg(1, memoryview(self._win))
             self._buf.set_arg(2, memoryview(self._n_in))
+            self._buf_eval, self._eval = self._eval, self._eval_windowed
 
-    def __call__(self, x_m: float, y_m: float, hint: int | None = None,
-                 *extra: float) -> list[float]:
-        """The first output as a list of floats (the others stay in ``outputs``);
-        ``extra`` fills the parameter vector after (q_x, q_y, h, forced)."""
+    def __call__(self, x_m: float, y_m: float, hint: int | None = None) -> list[float]:
+        """The first output as a list of floats (the others stay in ``outputs``)."""
         if not (math.isfinite(x_m) and math.isfinite(y_m)):
             raise ValueError(f"project: non-finite point ({x_m}, {y_m})")
-        p = self._p
-        p[0], p[1] = x_m, y_m
-        for i, v in enumerate(extra, 4):
-            p[i] = v
+        p = self.params
+        p[0] = x_m
+        p[1] = y_m
         if hint is None:
-            p[2], p[3] = self._global(x_m, y_m), 1.0
+            p[2] = self._global(x_m, y_m)
+            p[3] = 1.0
         else:
-            h, n = int(hint), self._n
-            p[2], p[3] = (h if h < n else n - 1) if h > 0 else 0, 0.0
-        self._evaluate()
-        if not self.outputs[0][_pj.Out.OK]:
-            p[2], p[3] = self._global(x_m, y_m), 1.0
-            self._evaluate()
-        return self.outputs[0].tolist()
+            h = int(hint)
+            p[2] = (h if h < self._last else self._last) if h > 0 else 0
+            p[3] = 0.0
+        self._eval()
+        if not self._out[0]:  # Out.OK: the local search failed, search globally
+            p[2] = self._global(x_m, y_m)
+            p[3] = 1.0
+            self._eval()
+        return self._out.tolist()
 
     def _global(self, x_m: float, y_m: float) -> int:
         return int(self.track._tree.query((x_m, y_m))[1])
 
-    def _evaluate(self) -> None:
-        if self._win is not None:
-            first = (int(self._p[2]) - LOCAL_WINDOW - 2 + _PAD) * _pj.ROW
-            self._win[:] = self.track._table_flat[first:first + self._rows]
-        self._eval()
+    def _eval_windowed(self) -> None:
+        first = (int(self.params[2]) - LOCAL_WINDOW - 2 + _PAD) * _pj.ROW
+        self._win[:] = self.track._table_flat[first:first + self._rows]
+        self._buf_eval()

@@ -586,3 +586,13 @@ def test_scalar_pose_at_gives_np_interps_numbers():
         assert np.array_equal(got, want, equal_nan=True), q
     assert TRACK.pose_at(3) == TRACK.pose_at(3.0)
     np.testing.assert_array_equal(np.array(TRACK.pose_at(qs)), [np.interp(qs, s, c) for c in cols])
+
+
+def test_track_pickles_after_projection():
+    import pickle
+
+    tr = Track.from_dict(tomllib.loads(ARC_TRACK))
+    p = tr.project(12.0, 1.0)
+    back = pickle.loads(pickle.dumps(tr))
+    assert back.project(12.0, 1.0) == p
+    np.testing.assert_array_equal(back.s_m, tr.s_m)

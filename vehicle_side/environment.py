@@ -26,6 +26,8 @@ from vehicle_side.params import VehicleParams
 from vehicle_side.plant import Geometry, S
 
 _XY_YAW = [int(S.X), int(S.Y), int(S.YAW)]
+_X, _Y, _YAW = _XY_YAW
+_YAW_AT = projection.N_PARAMS  # the yaw's entry in the parameter vector
 
 
 def mu_expr(track: Track, s):
@@ -77,6 +79,7 @@ class RoadEnvironment:
     def __init__(self, track: Track, params: VehicleParams | None = None):
         self.track = track
         self._locate = Locator(track, environment_function(track, params or VehicleParams()))
+        self._yaw = self._locate.params  # its entry N_PARAMS is the CG's yaw
         self._env = np.frombuffer(self._locate.outputs[1])
 
     def __call__(self, x: np.ndarray | list[float], hint: int | None = None
@@ -87,8 +90,8 @@ class RoadEnvironment:
         projection's ``index`` as ``hint`` for a fast local search.
         """
         if type(x) is list:
-            px, py, yaw = x[_XY_YAW[0]], x[_XY_YAW[1]], x[_XY_YAW[2]]
+            px, py, self._yaw[_YAW_AT] = x[_X], x[_Y], x[_YAW]
         else:
-            px, py, yaw = x[_XY_YAW].tolist()
-        proj = self._locate(px, py, hint, yaw)
+            px, py, self._yaw[_YAW_AT] = x[_XY_YAW].tolist()
+        proj = self._locate(px, py, hint)
         return self._env.copy(), self.track.projection_of(proj)

@@ -321,9 +321,9 @@ def plant_functions(p: VehicleParams, n_substeps: int = 10, dt_s: float = PLANT_
     xdot, y = dynamics(p, xs, us, es)
     ode = ca.Function("plant_ode", [xs, us, es], [xdot, y], ["x", "u", "env"], ["xdot", "y"])
     # The step is an MX graph calling the SX ``ode`` 4·n + 1 times, not its SX expansion:
-    # the same floating-point operations in the same order (bit-identical results), but the
-    # generated C holds ``ode`` once (~40 kB instead of ~580 kB), so it stays in the
-    # instruction cache between calls: 47 -> 33 µs per call inside a lap, measured here.
+    # the same floating-point operations in the same order, but the generated C holds
+    # ``ode`` once instead of 4·n + 1 inlined copies, so it stays in the instruction cache
+    # between calls (sizes and times in PERFORMANCE.md).
     xm, um, em = ca.MX.sym("x", N_STATES), ca.MX.sym("u", N_INPUTS), ca.MX.sym("env", N_ENV)
     xk = xm
     for _ in range(n_substeps):  # classic 4th-order Runge-Kutta, inputs held

@@ -93,8 +93,7 @@ def _magic(b, c, d, e, x):
 
 def _cos_atan(x):
     """cos(atan x) written as 1/√(1 + x²): the same function without two libm calls (the
-    MF weighting functions with C = 1 are cos(atan(·)); measured 20 % of the plant's C
-    time)."""
+    MF weighting functions with C = 1 are cos(atan(·)), evaluated 8 times per ode call)."""
     return 1.0 / ca.sqrt(1.0 + x * x)
 
 
