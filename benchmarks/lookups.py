@@ -83,7 +83,7 @@ def f_pose(n):
 
 
 def f_measure(n):
-    for i in range(n):
+    for _ in range(n):
         measure(truth, cfg, rng)
 
 
