@@ -10,6 +10,7 @@ names the dotted key. The resolved configuration is written into each run folder
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 import types
@@ -19,12 +20,60 @@ from pathlib import Path
 from typing import Any
 
 from common.keys import check_chunk
+from common.lookahead import LookaheadParams
 
 MODES = ("lad", "srpt-actual", "srpt-ekf")
 """Teleoperation modes: ``lad`` — the look-ahead driver sends steer commands (SPEC §8);
 ``srpt-actual`` — the human model sends reference poses and the vehicle's NMPC drives
 through them on the actual states (paper mode (i)); ``srpt-ekf`` — the same on the EKF's
 estimate from the noisy minimal sensor set ``noise_set`` (paper modes (ii)-(vi))."""
+
+
+Q_PAPER_STD = (0.0125, 0.0011, 1.0, 0.3162, 0.3415, 0.0008, 1.0, 1.0, 2e-5)
+"""Std devs of the EKF's process noise, paper eq. ``eq processCovariance``, in the order of
+the EKF state X = [β, ψ̇, ψ, F_yF, F_yR, V_x, x, y, δ], SI units; Q_k = diag(std²)/10."""
+Q_PAPER_DIAG = tuple(s * s / 10.0 for s in Q_PAPER_STD)
+"""The paper's Q_k: variances per 1 ms prediction step, X order (eq. ``eq processCovariance``)."""
+
+
+@dataclass(frozen=True)
+class NmpcWeights:
+    """Weights of the NMPC's cost (``vehicle_side.nmpc``), each as the tolerated size σ of
+    its term (weight 1/σ²). The paper gives none; these are the project's tuning."""
+
+    sigma_speed_mps: float = 0.5
+    """Stage: speed above or below V_ref, m/s."""
+    sigma_steer_rate_radps: float = 0.35
+    """Stage: steer rate δ̇, rad/s."""
+    sigma_accel_mps2: float = 1.5
+    """Stage: acceleration a, m/s²."""
+    sigma_path_m: float = 0.5
+    """Stage: lateral distance from the reference pose's heading line, m (what makes the
+    controller slow down where the steer-rate limit binds)."""
+    sigma_lon_m: float = 1.0
+    """Terminal: longitudinal distance from the reference pose, m."""
+    sigma_lat_m: float = 0.1
+    """Terminal: lateral distance from the reference pose, m."""
+    sigma_yaw_rad: float = 0.05
+    """Terminal: heading error, rad."""
+
+    def __post_init__(self):
+        _positive(self, *(f.name for f in dataclasses.fields(self)))
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    """srpt-ekf: the EKF's tuning (``vehicle_side.ekf``)."""
+
+    q_diag: tuple[float, ...] = Q_PAPER_DIAG
+    """Process-noise variances Q_k per 1 ms prediction step, 9 numbers in the order of the
+    EKF state [β, ψ̇, ψ, F_yF, F_yR, V_x, x, y, δ], SI units² (default: the paper's, eq.
+    ``eq processCovariance``; ``srpt tune-q`` tunes them)."""
+
+    def __post_init__(self):
+        q = self.q_diag
+        if len(q) != 9 or not all(math.isfinite(v) and v >= 0 for v in q):
+            raise ValueError(f"q_diag must be 9 finite variances ≥ 0, got {list(q)!r}")
 
 
 @dataclass(frozen=True)
@@ -50,6 +99,10 @@ class VehicleNodeConfig:
     off_course_m: float = 8.0
     """End the run (not completed) when |ΔY| exceeds this, m: the car has left the road
     and the projection onto the centre line no longer means anything; 0 = never."""
+    nmpc: NmpcWeights = field(default_factory=NmpcWeights)
+    """SRPT: the NMPC's cost weights, table ``[vehicle.nmpc]``."""
+    ekf: EkfConfig = field(default_factory=EkfConfig)
+    """srpt-ekf: the EKF's process noise, table ``[vehicle.ekf]``."""
 
     def __post_init__(self):
         _positive(self, "speed_kph", "state_rate_hz", "watchdog_timeout_s",
@@ -67,10 +120,11 @@ class OperatorNodeConfig:
 
     rate_hz: float = 30.0
     """Decision rate of the operator, Hz (SPEC §1: 30 Hz)."""
-    k1_radpm: float = 0.213
-    """Look-ahead driver gain k₁, rad/m (paper §4)."""
-    k2_s: float = 0.90
-    """Look-ahead time k₂, s (paper eq. lookaheadDriverModel2)."""
+    k1_radpm: float = LookaheadParams.k1_radpm
+    """Look-ahead driver gain k₁, rad/m (paper §4; default from common.lookahead)."""
+    k2_s: float = LookaheadParams.k2_s
+    """Look-ahead time k₂, s (paper eq. lookaheadDriverModel2; default from
+    common.lookahead)."""
     reference_frame: str = "global"
     """SRPT: send the global reference pose (the paper's choice) or the relative one."""
     horizon_s: float = 1.0
@@ -182,6 +236,12 @@ def _coerce(tp, value, key: str):
             raise ValueError(f"{key} must be a table")
         return build(tp, value, key)
     if origin is tuple:
+        item = typing.get_args(tp)[0]
+        if item is float:
+            if not isinstance(value, list | tuple) or not all(
+                    isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+                raise ValueError(f"{key} must be a list of numbers, got {value!r}")
+            return tuple(float(v) for v in value)
         if isinstance(value, str):
             value = [value]
         if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
@@ -285,31 +345,47 @@ def to_dict(cfg) -> dict:
 
 
 def to_toml(cfg) -> str:
-    """TOML text of a config (scalars first, then one table per nested dataclass)."""
+    """TOML text of a config (:func:`toml_dumps` of :func:`to_dict`)."""
+    return toml_dumps(to_dict(cfg))
+
+
+def toml_dumps(d: dict) -> str:
+    """TOML text of a nested dict: the project's one TOML writer.
+
+    Scalars first, then one table per nested dict (a table holding only tables gets no
+    header of its own). Floats as ``repr`` (exact; ``inf``, ``-inf``, ``nan`` are TOML
+    too), lists and tuples as arrays, strings as basic strings; None values are left out.
+    ``tomllib.loads`` gives ``d`` back (tuples as lists).
+    """
     lines: list[str] = []
 
     def emit(d: dict, prefix: str):
+        scalars = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d.items()
+                   if not isinstance(v, dict) and v is not None]
         tables = {k: v for k, v in d.items() if isinstance(v, dict)}
-        for k, v in d.items():
-            if not isinstance(v, dict):
-                lines.append(f"{k} = {_toml_value(v)}")
+        if prefix and (scalars or not tables):
+            lines.extend(("", f"[{prefix}]"))
+        lines.extend(scalars)
         for k, v in tables.items():
-            name = f"{prefix}.{k}" if prefix else k
-            lines.append("")
-            lines.append(f"[{name}]")
-            emit(v, name)
+            emit(v, f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k))
 
-    emit(to_dict(cfg), "")
+    emit(d, "")
     return "\n".join(lines).lstrip() + "\n"
+
+
+def _toml_key(k: str) -> str:
+    if k and all(c.isascii() and (c.isalnum() or c in "_-") for c in k):
+        return k
+    return _toml_value(str(k))
 
 
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
+        return repr(v)  # exact; repr(inf) = "inf", repr(nan) = "nan": TOML floats
+    if isinstance(v, str):  # a JSON string without \uXXXX surrogates is a TOML basic string
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(v, list | tuple):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {v!r} to TOML")

@@ -7,6 +7,8 @@ samples, so RMS is a time RMS as in the paper.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from common.track import Track
@@ -72,3 +74,70 @@ def window_errors(x_m, y_m, yaw_rad, est_x_m, est_y_m, est_yaw_rad, lag: int
     ex, ey, epsi = relative(*e)
     dpsi = np.angle(np.exp(1j * (epsi - apsi)))
     return ex - ax, ey - ay, dpsi
+
+
+def lap_summary(track: Track, tr: dict[str, np.ndarray]) -> dict:
+    """Scores of a recorded lap (``vehicle_side.recorder.TRAJ_COLUMNS``): the region table
+    (paper Fig. 12_DeltaY), max and RMS ΔY, the extremes of speed, steer rate and the
+    acceleration command; NaN for an empty trajectory."""
+    n = len(tr["t_s"])
+    dy = tr["dy_m"]
+
+    def stat(f, a):
+        return float(f(a)) if n else math.nan
+
+    return {
+        "regions": {k: {m: v[m] for m in ("dy_max_m", "dy_rms_m", "v_mean_mps")}
+                    for k, v in region_table(track, tr["s_m"], dy, tr["speed_mps"]).items()},
+        "dy_max_m": stat(np.max, np.abs(dy)),
+        "dy_rms_m": float(np.sqrt(np.mean(dy * dy))) if n else math.nan,
+        "speed_max_mps": stat(np.max, tr["speed_mps"]),
+        "steer_rate_max_radps": stat(np.max, np.abs(tr["steer_rate_radps"])),
+        "accel_min_mps2": stat(np.min, tr["accel_cmd_mps2"]),
+        "accel_max_mps2": stat(np.max, tr["accel_cmd_mps2"]),
+    }
+
+
+def ekf_summary(track: Track, tr: dict[str, np.ndarray], lag: int) -> dict | None:
+    """Estimation errors of a recorded lap (paper Figs. 14-16): β and ψ̇ errors and the
+    ``lag``-sample window errors of the relative pose (:func:`window_errors`), for the lap
+    and per region. None for an empty trajectory."""
+    if not len(tr["t_s"]):
+        return None
+    dx, dy, dpsi = window_errors(tr["x_m"], tr["y_m"], tr["yaw_rad"], tr["est_x_m"],
+                                 tr["est_y_m"], tr["est_yaw_rad"], lag)
+    beta_err = np.abs(tr["est_beta_rad"] - tr["beta_rad"])
+    r_err = np.abs(tr["est_yaw_rate_radps"] - tr["yaw_rate_radps"])
+    win_region = track.region_index(tr["s_m"][lag:])
+    reg = track.region_index(tr["s_m"])
+
+    def mx(a, m):
+        return float(np.max(a[m])) if np.any(m) else math.nan
+
+    def stats(sel, wsel):
+        return {"beta_err_max_deg": math.degrees(mx(beta_err, sel)),
+                "yawrate_err_max_radps": mx(r_err, sel),
+                "window_0p3s": {"dx_max_m": mx(np.abs(dx), wsel),
+                                "dy_max_m": mx(np.abs(dy), wsel),
+                                "dpsi_max_deg": math.degrees(mx(np.abs(dpsi), wsel))}}
+
+    out = stats(np.ones_like(reg, bool), np.ones_like(win_region, bool))
+    out["regions"] = {r.name: stats(reg == k, win_region == k)
+                      for k, r in enumerate(track.regions)}
+    return out
+
+
+def nmpc_summary(solve_times_s, period_ms: float, failures: int, stops: int,
+                 unplaceable: int) -> dict:
+    """Solve-time statistics (wall clock, ms) and failure counts of the NMPC."""
+    t = np.asarray(solve_times_s, dtype=float) * 1e3
+    return {
+        "solves": int(t.size),
+        "solve_ms_p50": float(np.percentile(t, 50)) if t.size else None,
+        "solve_ms_p99": float(np.percentile(t, 99)) if t.size else None,
+        "solve_ms_max": float(t.max()) if t.size else None,
+        "failures": failures,
+        "stops": stops,
+        "deadline_misses": int(np.sum(t > period_ms)),
+        "unplaceable_references": unplaceable,
+    }

@@ -26,7 +26,7 @@ state the human model
      the vehicle's (drifting) estimate frame. With perfect estimates P̂ = P this is
      P_O^D, eq. ``humanPerfectStates``;
    * ``frame = "relative"``: P_{C′}^D itself; the vehicle composes it onto its own
-     estimated pose at the basis time stamp (:func:`vehicle_reference_from_relative`),
+     estimated pose at the basis time stamp (``Pose2.compose``, :mod:`vehicle_side.stack`),
      which gives the same X̂_Ref without sending an absolute pose.
 
 All functions are pure: no clock, no transport, no history. Round-trip delay τ comes from
@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 from common.pose import Pose2
 from common.track import Projection, Track
+from vehicle_side.params import VehicleParams
 
 FRAMES = ("global", "relative")  #: reference-pose options of paper §2 "Human model"
 
@@ -58,9 +59,9 @@ class HumanModelParams:
     horizon_s: float = 1.0
     """Δt_Horizon, s: look-ahead time past the round trip (paper eq. lookaheaDistance;
     the same 1 s as the NMPC horizon, paper §2)."""
-    l_front_m: float = 1.3
-    """l_F, m: CG-to-front-axle distance, lower bound of the look-ahead (paper Table
-    vehicleParameters)."""
+    l_front_m: float = VehicleParams.l_front_m
+    """l_F, m: CG-to-front-axle distance, lower bound of the look-ahead (the car's
+    :attr:`~vehicle_side.params.VehicleParams.l_front_m`, paper Table vehicleParameters)."""
     frame: str = "global"
     """What is sent: ``"global"`` X̂_Ref (the paper's choice) or ``"relative"`` P_{C′}^D."""
 
@@ -152,16 +153,6 @@ def decide_reference(track: Track, actual_delayed: Pose2, estimated_delayed: Pos
     return ReferenceDecision(p.frame, pose, actual_delayed, c, d, lookahead,
                              float(round_trip_s), s_d)
 
-
-def vehicle_reference_from_relative(relative: Pose2, estimated_at_basis: Pose2) -> Pose2:
-    """Vehicle side of the relative option: X̂_Ref = P̂_O^{C′} ⊕ P_{C′}^D.
-
-    ``estimated_at_basis`` is the vehicle's own estimated pose at the reference's
-    ``basis_t_us`` (the send stamp of the state the operator decided on), looked up by the
-    caller in its pose history. If that lookup returns the pose that was sent in that
-    state, the result equals the global option's reference exactly.
-    """
-    return estimated_at_basis.compose(relative)
 
 
 # --- round-trip delay ---------------------------------------------------------------------

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from common import keys
 from common.config import RunConfig
+from common.lookahead import LookaheadParams, lookahead_steer
 from common.messages import ReferencePose, SteerCommand, VehicleState
 from common.pose import Pose2
 from common.runtime import Delivered, Node
@@ -35,7 +36,6 @@ from operator_side.human_model import (
     decide_reference,
     round_trip_from_echo,
 )
-from operator_side.lookahead_driver import LookaheadParams, lookahead_steer
 
 
 class OperatorNode(Node):

@@ -66,9 +66,11 @@ def _time_plant(plant, sim_seconds: float, env_of=None, repeat: int = 3) -> floa
     """Best-of-``repeat`` wall time for ``sim_seconds`` of a constant-radius drive."""
     import numpy as np
 
-    from vehicle_side.actuator import V_REF_MPS, SpeedHold
+    from common.config import VehicleNodeConfig
+    from vehicle_side.actuator import SpeedHold
     from vehicle_side.plant import S, initial_state, target_input, uniform_env
 
+    V_REF_MPS = VehicleNodeConfig.speed_kph / 3.6  # noqa: N806
     hold = SpeedHold()
     n = int(round(sim_seconds / plant.dt_s))
     best = float("inf")
@@ -90,9 +92,10 @@ def _time_plant(plant, sim_seconds: float, env_of=None, repeat: int = 3) -> floa
 def _time_compiled_call(plant, calls: int, repeat: int = 3) -> float:
     """Best-of-``repeat`` wall time per call of the compiled step alone (buffers already
     filled with a drive's state), to split ``Plant.step`` into C and Python wrapper."""
-    from vehicle_side.actuator import V_REF_MPS
+    from common.config import VehicleNodeConfig
     from vehicle_side.plant import initial_state, target_input, uniform_env
 
+    V_REF_MPS = VehicleNodeConfig.speed_kph / 3.6  # noqa: N806
     plant.step(initial_state(V_REF_MPS), target_input(0.05, 0.0), uniform_env(1.0))
     run = plant._fast._eval
     best = float("inf")

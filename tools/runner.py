@@ -107,8 +107,12 @@ def write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None) -> None:
-    """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too)."""
+def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None) -> dict:
+    """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too).
+
+    Returns the nodes' results as :func:`summarize` takes them: ``{"vehicle": ...,
+    "operator": ..., "netem": ...}``.
+    """
     from common.runtime import run_node, run_virtual_inprocess
     from common.transport import InMemoryBus
 
@@ -123,6 +127,7 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
     vehicle = make_vehicle(cfg, bus.transport(), run_dir, plant, nmpc, track)
     operator = make_operator(cfg, bus.transport(), run_dir, track)
     proxy.start()
+    results: dict = {}
     try:
         if cfg.clock == "virtual":
             run_virtual_inprocess([vehicle, operator])
@@ -143,13 +148,16 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
                 t.join()
             if errors:
                 raise errors[0]
+        results = {"vehicle": vehicle.summary, "operator": operator.result()}
     finally:
-        write_json(run_dir / "netem_stats.json", proxy.stats())
+        results["netem"] = proxy.stats()
+        write_json(run_dir / "netem_stats.json", results["netem"])
         for n in (vehicle, operator):
             n.close()
         proxy.close()
         if bridge is not None:
             write_json(run_dir / "viz_stats.json", bridge.close())
+    return results
 
 
 def node_command(role: str, run_dir: Path) -> list[str]:
@@ -202,13 +210,24 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
             stop_viz_process(viz_proc)
 
 
-def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float) -> dict:
-    """summary.json from the nodes' result files (issue-3 schema; keys only ever added)."""
-    veh = json.loads((run_dir / "vehicle_result.json").read_text())
-    op_path = run_dir / "operator_result.json"
-    op = json.loads(op_path.read_text()) if op_path.exists() else {"operator_messages": {}}
-    stats_path = run_dir / "netem_stats.json"
-    net = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+def _read_json(path: Path, default=None):
+    return json.loads(path.read_text()) if path.exists() else default
+
+
+def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
+              results: dict | None = None) -> dict:
+    """summary.json from the nodes' results (issue-3 schema; keys only ever added).
+
+    ``results``: ``{"vehicle", "operator", "netem"}`` as :func:`run_inprocess` returns
+    them; without (the nodes ran as processes), the result files in ``run_dir``.
+    """
+    if results is None:
+        results = {"vehicle": _read_json(run_dir / "vehicle_result.json"),
+                   "operator": _read_json(run_dir / "operator_result.json"),
+                   "netem": _read_json(run_dir / "netem_stats.json")}
+    veh = results["vehicle"]
+    op = results.get("operator") or {"operator_messages": {}}
+    net = results.get("netem") or {}
     vm, om = veh["vehicle_messages"], op.get("operator_messages", {})
     dropped = sum(net.get(d, {}).get("dropped_loss", 0) + net.get(d, {}).get("dropped_queue", 0)
                   for d in ("downlink", "uplink"))
@@ -266,12 +285,13 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None) -> dict:
     """
     cfg, run_dir = prepare_run(cfg)
     if cfg.transport == "zenoh":
-        from vehicle_side.node import warm_up
+        from vehicle_side.stack import warm_up
 
         warm_up(cfg)  # compile once here, not inside the nodes' start-up timeout
     t0 = time.perf_counter()
+    results = None
     if cfg.transport == "inprocess":
-        run_inprocess(cfg, run_dir, plant, viz, nmpc)
+        results = run_inprocess(cfg, run_dir, plant, viz, nmpc)
     else:
         run_processes(cfg, run_dir, viz=viz)
-    return summarize(cfg, run_dir, time.perf_counter() - t0)
+    return summarize(cfg, run_dir, time.perf_counter() - t0, results)

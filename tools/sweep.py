@@ -67,6 +67,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+from common.config import toml_dumps
 from tools.sweep_spec import (
     Point,
     SweepSpec,
@@ -140,27 +141,6 @@ def _solvers(qp_solver: str, srpt: bool):
     return plant, _SOLVER_CACHE[key]
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v) if math.isfinite(v) else ("inf" if v > 0 else "-inf")
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a valid TOML basic string
-    raise TypeError(f"cannot write {v!r} to a link file")
-
-
-def _toml_lines(d: dict, prefix: str = "") -> list[str]:
-    lines = [f"{k} = {_toml_value(v)}" for k, v in d.items()
-             if not isinstance(v, dict) and v is not None]
-    if prefix and lines:
-        lines = ["", f"[{prefix}]"] + lines
-    for k, v in d.items():
-        if isinstance(v, dict):
-            lines += _toml_lines(v, f"{prefix}.{k}" if prefix else k)
-    return lines
-
-
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
@@ -220,7 +200,7 @@ def run_point(point: dict[str, Any]) -> dict[str, Any]:
             (out / "links").mkdir(parents=True, exist_ok=True)
             link_path = out / "links" / f"{pid}.toml"
             head = [f"# link of sweep point {pid} (base {cfg.delay})"]
-            _write_atomic(link_path, "\n".join(head + _toml_lines(link)).strip() + "\n")
+            _write_atomic(link_path, "\n".join(head) + "\n" + toml_dumps(link))
             import dataclasses
 
             cfg = dataclasses.replace(cfg, delay=str(link_path))

@@ -11,12 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-ACCEL_MIN_MPS2 = -3.0
-"""Lower acceleration limit a_min, m/s² (paper eq. inputConstraints2)."""
-ACCEL_MAX_MPS2 = 1.0
-"""Upper acceleration limit a_max, m/s² (paper eq. inputConstraints2)."""
-V_REF_MPS = 22.0 / 3.6
-"""Speed cap V_Ref of the paper's experiments, m/s (22 km/h, paper §4)."""
+from vehicle_side.params import VehicleParams
 
 
 @dataclass(frozen=True)
@@ -31,8 +26,10 @@ class SpeedHold:
 
     gain_1ps: float = 1.5
     resistance_mps2: float = 0.106
-    accel_min_mps2: float = ACCEL_MIN_MPS2
-    accel_max_mps2: float = ACCEL_MAX_MPS2
+    accel_min_mps2: float = VehicleParams.accel_min_mps2
+    """a_min, m/s² (:attr:`VehicleParams.accel_min_mps2`)."""
+    accel_max_mps2: float = VehicleParams.accel_max_mps2
+    """a_max, m/s² (:attr:`VehicleParams.accel_max_mps2`)."""
 
     def __post_init__(self) -> None:
         if not self.gain_1ps > 0:

@@ -39,6 +39,7 @@ import casadi as ca
 import numpy as np
 
 from common.casadi_cache import FAST_FLAGS, FastFunction, compile_cached
+from common.config import Q_PAPER_DIAG, Q_PAPER_STD  # noqa: F401 (re-exported)
 from vehicle_side.params import VehicleParams
 from vehicle_side.sensors import N_MEAS, PAPER_STD, Meas, NoiseConfig, R_matrix
 
@@ -76,10 +77,8 @@ OBSERVABLE = (X.BETA, X.YAW_RATE, X.FY_F, X.FY_R, X.VX, X.STEER)
 """States observable through eq. ``eq measeurementModel`` (paper §2 "Prediction noise")."""
 POSE = (X.X, X.Y, X.YAW)
 _BETA, _VX, _STEER = int(X.BETA), int(X.VX), int(X.STEER)  # plain ints: faster indexing
-Q_PAPER_STD = (0.0125, 0.0011, 1.0, 0.3162, 0.3415, 0.0008, 1.0, 1.0, 2e-5)
-"""Std devs of eq. ``eq processCovariance`` in X order, SI units; Q_k = diag(std²)/10."""
-Q_PAPER_DIAG = tuple(s * s / 10.0 for s in Q_PAPER_STD)
-"""Variances per 1 ms prediction step, eq. ``eq processCovariance``."""
+# Q_PAPER_STD, Q_PAPER_DIAG: the paper's process noise (eq. ``eq processCovariance``), X
+# order; defined with the run configuration's EKF key (common.config.EkfConfig)
 
 
 def _frozen_array(values) -> np.ndarray:

@@ -71,6 +71,7 @@ import casadi as ca
 import numpy as np
 
 from common.casadi_cache import FAST_FLAGS, FastFunction, compile_cached
+from common.config import NmpcWeights
 from vehicle_side.params import GRAVITY_MPS2, VehicleParams
 from vehicle_side.tyre import TyreParams
 
@@ -101,7 +102,11 @@ QP_OPTIONS = {
 
 @dataclass(frozen=True)
 class NmpcParams:
-    """Horizon, weights and limits of the NMPC (weights as 1/σ²: σ is the tolerated size)."""
+    """Horizon, weights and model of the NMPC (weights as 1/σ²: σ is the tolerated size).
+
+    The input and steer limits are the car's (:class:`~vehicle_side.params.VehicleParams`:
+    ``steer_rate_max_radps``, ``accel_min_mps2``, ``accel_max_mps2``, ``steer_max_rad``).
+    """
 
     horizon_s: float = 1.0
     """Δt_Horizon, s (paper §2: the reference poses are ~1 s ahead)."""
@@ -111,22 +116,12 @@ class NmpcParams:
     """RK4 steps per interval. Two (h = 25 ms) are stable down to the model's speed floor,
     where the fastest lateral mode is −99 1/s (RK4 gain 0.63 per step, |·| < 1), and
     change a whole lap by < 2 µm of ΔY against four (measured), at 30 % less cost."""
-    sigma_speed_mps: float = 0.5
-    sigma_steer_rate_radps: float = 0.35
-    sigma_accel_mps2: float = 1.5
-    sigma_path_m: float = 0.5
-    """Stage lateral distance from the reference pose's heading line (speed modulation)."""
-    sigma_lon_m: float = 1.0
-    sigma_lat_m: float = 0.1
-    sigma_yaw_rad: float = 0.05
+    weights: NmpcWeights = NmpcWeights()
+    """The cost's weights as tolerated sizes σ (``[vehicle.nmpc]`` in the run config)."""
     mu_nominal: float = 1.0
     """Road friction the model assumes (SPEC §6: unaware of low-μ regions)."""
     v_model_min_mps: float = 1.5
     """Speed floor in the model's slip angles (the single-track model is singular at 0)."""
-    steer_rate_max_radps: float = math.radians(20.0)
-    accel_min_mps2: float = -3.0
-    accel_max_mps2: float = 1.0
-    steer_max_rad: float = math.radians(35.0)
     input_blocks: tuple[int, ...] = (2, 2, 4, 4, 4, 4)
     """Move blocking: how many consecutive intervals share one input (δ̇, a), first block
     first; the blocks cover the horizon (sum = ``n_steps``). The states, the stage costs
@@ -142,17 +137,12 @@ class NmpcParams:
     """Consecutive failed solves after which the controller asks for a safe stop."""
 
     def __post_init__(self):
-        for name in ("horizon_s", "sigma_speed_mps", "sigma_steer_rate_radps",
-                     "sigma_accel_mps2", "sigma_path_m", "sigma_lon_m", "sigma_lat_m",
-                     "sigma_yaw_rad", "mu_nominal", "v_model_min_mps", "steer_rate_max_radps",
-                     "accel_max_mps2", "steer_max_rad"):
+        for name in ("horizon_s", "mu_nominal", "v_model_min_mps"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"NmpcParams.{name} must be positive and finite, got {v!r}")
         if self.n_steps < 2 or self.substeps < 1 or self.max_failures < 1:
             raise ValueError("NmpcParams: n_steps ≥ 2, substeps ≥ 1, max_failures ≥ 1")
-        if not self.accel_min_mps2 < 0:
-            raise ValueError("NmpcParams.accel_min_mps2 must be negative")
         blocks = self.blocks
         if any(int(b) != b or b < 1 for b in blocks) or sum(blocks) != self.n_steps:
             raise ValueError(f"NmpcParams.input_blocks {self.input_blocks!r}: positive "
@@ -249,18 +239,19 @@ def condensed_linearisation(vp: VehicleParams, p: NmpcParams) -> ca.Function:
     ps = ca.SX.sym("P", NX + 4)
     xr, yr, pr, vref = ps[NX], ps[NX + 1], ps[NX + 2], ps[NX + 3]
     cr, sr = ca.cos(pr), ca.sin(pr)
+    wt = p.weights
     scale = 1.0 / math.sqrt(N)  # stage terms averaged over the horizon
     e_lon = cr * (xs[NS.X] - xr) + sr * (xs[NS.Y] - yr)
     e_lat = -sr * (xs[NS.X] - xr) + cr * (xs[NS.Y] - yr)
-    r_stage = ca.vertcat(scale * (xs[NS.VX] - vref) / p.sigma_speed_mps,
-                         scale * e_lat / p.sigma_path_m)
-    r_term = ca.vertcat(e_lon / p.sigma_lon_m, e_lat / p.sigma_lat_m,
-                        (xs[NS.YAW] - pr) / p.sigma_yaw_rad)
+    r_stage = ca.vertcat(scale * (xs[NS.VX] - vref) / wt.sigma_speed_mps,
+                         scale * e_lat / wt.sigma_path_m)
+    r_term = ca.vertcat(e_lon / wt.sigma_lon_m, e_lat / wt.sigma_lat_m,
+                        (xs[NS.YAW] - pr) / wt.sigma_yaw_rad)
     stage_res = ca.Function("nmpc_r_stage", [xs, ps], [r_stage, ca.jacobian(r_stage, xs)])
     term_res = ca.Function("nmpc_r_term", [xs, ps], [r_term, ca.jacobian(r_term, xs)])
     # input effort residuals are linear: w_u ⊙ U, a block weighted by its share of N
-    w_u = np.concatenate([math.sqrt(n / N) * np.array([1.0 / p.sigma_steer_rate_radps,
-                                                      1.0 / p.sigma_accel_mps2])
+    w_u = np.concatenate([math.sqrt(n / N) * np.array([1.0 / wt.sigma_steer_rate_radps,
+                                                      1.0 / wt.sigma_accel_mps2])
                           for n in p.blocks])
 
     U, P = ca.MX.sym("U", nu), ca.MX.sym("P", NX + 4)
@@ -365,7 +356,7 @@ class Nmpc:
 
     # -- construction ----------------------------------------------------------------------
     def _build(self) -> None:
-        p, N = self.p, self.N
+        p, N, vp = self.p, self.N, self.vp
         nb = len(p.blocks)
         nu, nc = NU * nb, 2 * N
         lin = compile_cached(condensed_linearisation(self.vp, p),
@@ -377,14 +368,14 @@ class Nmpc:
         # one Function for bounds, linearisation and QP, called through its buffer: two
         # input arrays, no DM conversions
         U, P = ca.MX.sym("U", nu), ca.MX.sym("P", NX + 4)
-        lbu = np.tile([-p.steer_rate_max_radps, p.accel_min_mps2], nb)
-        ubu = np.tile([p.steer_rate_max_radps, p.accel_max_mps2], nb)
-        lbc = np.tile([-p.steer_max_rad, -np.inf], N)
+        lbu = np.tile([-vp.steer_rate_max_radps, vp.accel_min_mps2], nb)
+        ubu = np.tile([vp.steer_rate_max_radps, vp.accel_max_mps2], nb)
+        lbc = np.tile([-vp.steer_max_rad, -np.inf], N)
         # V_x ≤ V_ref; from above V_ref (an estimate a few % high, a lowered cap) relaxed to
         # a braking envelope at half of a_min, which the QP can always meet
         t_nodes = p.dt_s * np.arange(1, N + 1)  # time of x_1 … x_N
-        v_cap = ca.fmax(P[NX + 3], P[NS.VX] + 0.5 * p.accel_min_mps2 * t_nodes)
-        ubc = ca.vec(ca.vertcat(ca.DM.ones(1, N) * p.steer_max_rad, v_cap.T))
+        v_cap = ca.fmax(P[NX + 3], P[NS.VX] + 0.5 * vp.accel_min_mps2 * t_nodes)
+        ubc = ca.vec(ca.vertcat(ca.DM.ones(1, N) * vp.steer_max_rad, v_cap.T))
         H, g, C, c, cost, Z, S = lin(U, P)
         bounds = (lbu - U, ubu - U, lbc - c, ubc - c)
         sol = qp(h=H, g=g, a=C, lbx=bounds[0], ubx=bounds[1], lba=bounds[2], uba=bounds[3])
@@ -476,7 +467,7 @@ class Nmpc:
             pred = warm.z
         else:
             x0 = np.array(params[:NX])
-            steer_rate, accel, pred = 0.0, self.p.accel_min_mps2, np.repeat(x0[:, None],
+            steer_rate, accel, pred = 0.0, self.vp.accel_min_mps2, np.repeat(x0[:, None],
                                                                              N + 1, axis=1)
         return (replace(warm, failures=failures),
                 NmpcResult(steer_rate, accel, status, elapsed, cost, pred))

@@ -124,6 +124,11 @@ class VehicleParams:
     """Height of the aerodynamic centre of pressure above ground, m (taken at the CG)."""
     steer_rate_max_radps: float = math.radians(20.0)
     """Steering actuator rate limit |δ̇|, rad/s. SPEC §2/§6, paper eq. inputConstraints1."""
+    accel_min_mps2: float = -3.0
+    """Lower limit a_min of the acceleration demand, m/s² (braking). Paper eq.
+    inputConstraints2; the NMPC and the speed hold keep inside it."""
+    accel_max_mps2: float = 1.0
+    """Upper limit a_max of the acceleration demand, m/s². Paper eq. inputConstraints2."""
     steer_max_rad: float = math.radians(35.0)
     """Mechanical limit of the road-wheel steer angle |δ|, rad: typical 30-40°."""
     steer_servo_gain_1ps: float = 100.0
@@ -136,8 +141,10 @@ class VehicleParams:
             value = getattr(self, f.name)
             if not (isinstance(value, int | float) and math.isfinite(value)):
                 raise ValueError(f"VehicleParams.{f.name} must be a finite number, got {value!r}")
-            if f.name != "brake_bias_front" and value <= 0.0:
+            if f.name not in ("brake_bias_front", "accel_min_mps2") and value <= 0.0:
                 raise ValueError(f"VehicleParams.{f.name} must be positive, got {value!r}")
+        if not self.accel_min_mps2 < 0.0:
+            raise ValueError("VehicleParams.accel_min_mps2 must be negative")
         if not 0.0 <= self.brake_bias_front <= 1.0:
             raise ValueError("VehicleParams.brake_bias_front must be in [0, 1]")
         if abs(self.mass_front_kg + self.mass_rear_kg - self.mass_kg) > 1e-6 * self.mass_kg:

@@ -1,22 +1,27 @@
-"""Look-ahead driver: the conventional-teleoperation baseline (SPEC §8).
+"""The look-ahead steering law (SPEC §8), shared by both sides.
 
-The operator steers to bring a point ahead of the car onto the centre line, paper eqs.
-``lookaheadDriverModel1`` and ``lookaheadDriverModel2``::
+The operator's look-ahead driver (the conventional-teleoperation baseline, mode ``lad``)
+and the vehicle's lane keeper during a safe stop use this one law: steer to bring a point
+ahead of the car onto the centre line, paper eqs. ``lookaheadDriverModel1`` and
+``lookaheadDriverModel2``::
 
     δ = −k₁ · ΔY,    look-ahead distance = k₂ · V_x
 
 ΔY is the signed cross-track error (left positive) of the look-ahead point, which lies
 k₂ V_x ahead of the CG along the car's heading. k₁ = 0.213 rad/m and k₂ = 0.90 s, the
 paper's values, are used unchanged with and without delay (paper §4). The function is
-pure: the pose it is given may be delayed (teleoperation) or current (no delay).
+pure: the pose it is given may be delayed (the operator's view) or current (the vehicle's
+lane keeper).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from common.track import Projection, Track
+if TYPE_CHECKING:  # light to import: common.config takes its defaults from here
+    from common.track import Projection, Track
 
 
 @dataclass(frozen=True)

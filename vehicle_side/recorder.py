@@ -1,0 +1,130 @@
+"""What the vehicle records of a run: the 100 Hz trajectory, its CSV, counters, telemetry.
+
+:class:`VehicleRecorder` takes one row per tick from the stack's state before and after the
+step (:mod:`vehicle_side.stack`), keeps the rows in blocks of :data:`BLOCK_ROWS` and
+writes each full block to ``vehicle_traj.csv`` (so a crash loses at most one block). The
+CSV holds ``repr`` of each value as a Python float: exact, and the same bytes whichever
+process or transport ran the lap. The scoring of the recorded lap is
+:func:`common.metrics.vehicle_summary`.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from common.metrics import nmpc_summary
+from vehicle_side.ekf import X as EX
+from vehicle_side.nmpc import NmpcResult
+from vehicle_side.plant import S, Y
+from vehicle_side.stack import Estimate, StackState, StepOutput, side_slip_rad
+
+TRAJ_COLUMNS = ("t_s", "x_m", "y_m", "yaw_rad", "speed_mps", "lat_speed_mps",
+                "yaw_rate_radps", "steer_rad", "steer_rate_radps", "ay_mps2", "accel_cmd_mps2",
+                "steer_cmd_rad", "s_m", "dy_m", "safe_stop", "beta_rad", "fy_front_n",
+                "fy_rear_n", "est_x_m", "est_y_m", "est_yaw_rad", "est_speed_mps",
+                "est_beta_rad", "est_yaw_rate_radps", "est_fy_front_n", "est_fy_rear_n",
+                "est_steer_rad")
+"""Columns of ``vehicle_traj.csv`` (100 Hz, SI units): the actual state at each tick, the
+commands, the projection on the centre line, and the vehicle's estimate (``est_*``: the
+EKF in srpt-ekf, the actual state otherwise)."""
+BLOCK_ROWS = 100
+"""Rows per block: written to the CSV together (1 s at 100 Hz)."""
+
+_SX, _SY, _SYAW, _SU, _SV, _SR, _SSTEER = map(int, (S.X, S.Y, S.YAW, S.U, S.V, S.R, S.STEER))
+_YSTEER_RATE, _YAY, _YFYF, _YFYR = map(int, (Y.STEER_RATE, Y.AY, Y.FY_FRONT, Y.FY_REAR))
+
+
+class VehicleRecorder:
+    """Trajectory rows, the CSV file (``path``, or none) and the run's counters."""
+
+    def __init__(self, path: Path | None):
+        self._rows: list[tuple] = []
+        self._blocks: list[np.ndarray] = []
+        self._file = None
+        if path is not None:
+            self._file = open(path, "w", newline="")  # noqa: SIM115 (closed in close())
+            csv.writer(self._file).writerow(TRAJ_COLUMNS)
+        self.nmpc_times: list[float] = []
+        self.nmpc_fallbacks = self.nmpc_stops = self.bad_refs = self.ekf_resets = 0
+        self.compute_s = {"plant": 0.0, "track": 0.0, "ekf": 0.0}
+        """Wall time spent in the numerical cores during the run, s (NMPC: ``nmpc_times``)."""
+
+    def record(self, t_us: int, before: StackState, after: StackState, est: Estimate,
+               out: StepOutput, safe_stop: bool) -> tuple:
+        """Append the tick's row (the state before the step, the commands, the outputs
+        after it) and count what the step did; returns the row."""
+        xp, yp, yl = before.xl, before.yl, after.yl
+        row = (t_us / 1e6, xp[_SX], xp[_SY], xp[_SYAW], xp[_SU], xp[_SV], xp[_SR],
+               xp[_SSTEER], yl[_YSTEER_RATE], yl[_YAY], out.accel, out.steer_cmd,
+               out.proj.s_m, out.proj.dy_m, safe_stop, side_slip_rad(xp[_SU], xp[_SV]),
+               yp[_YFYF], yp[_YFYR], *est)
+        rows = self._rows
+        rows.append(row)
+        if len(rows) == BLOCK_ROWS:
+            self._flush()
+        cost = self.compute_s
+        cost["track"] += out.track_s
+        cost["plant"] += out.plant_s
+        cost["ekf"] += out.ekf_s
+        res = out.nmpc
+        if res is not None:
+            self.nmpc_times.append(res.solve_time_s)
+            if res.status != "ok":
+                self.nmpc_fallbacks += 1
+        self.nmpc_stops += out.nmpc_stopped
+        self.bad_refs += out.unplaceable
+        self.ekf_resets += out.ekf_reset
+        return row
+
+    def _flush(self) -> None:
+        """The pending rows become a block (and lines of the CSV)."""
+        if not self._rows:
+            return
+        block = np.array(self._rows, dtype=float).reshape(-1, len(TRAJ_COLUMNS))
+        self._rows = []
+        self._blocks.append(block)
+        if self._file is not None:
+            self._file.write("".join(",".join(map(repr, r)) + "\r\n" for r in block.tolist()))
+            self._file.flush()
+
+    def trajectory(self) -> dict[str, np.ndarray]:
+        """The recorded 100 Hz trajectory as named columns."""
+        self._flush()
+        arr = (np.concatenate(self._blocks) if self._blocks
+               else np.zeros((0, len(TRAJ_COLUMNS))))
+        return {name: arr[:, i] for i, name in enumerate(TRAJ_COLUMNS)}
+
+    def nmpc_summary(self, period_us: int) -> dict:
+        return nmpc_summary(self.nmpc_times, period_us / 1e3, self.nmpc_fallbacks,
+                            self.nmpc_stops, self.bad_refs)
+
+    def close(self) -> None:
+        """Write the pending rows and close the CSV (also after an exception)."""
+        self._flush()
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def vehicle_values(row: tuple) -> dict[str, float]:
+    """Telemetry channel ``vehicle``: the row's values by column name."""
+    return {name: float(v) for name, v in zip(TRAJ_COLUMNS[1:], row[1:], strict=True)}
+
+
+def ekf_values(state: StackState) -> dict[str, float]:
+    """Telemetry channel ``ekf``: standard deviations of the estimated pose."""
+    sd = np.sqrt(np.maximum(np.diag(state.ekf.P), 0.0))
+    return {"sigma_x_m": sd[EX.X], "sigma_y_m": sd[EX.Y], "sigma_yaw_rad": sd[EX.YAW]}
+
+
+def nmpc_values(res: NmpcResult, ref: tuple[float, float, float, float]) -> dict[str, float]:
+    """Telemetry channel ``nmpc``: the predicted path, solve time, status, the reference."""
+    v = {f"px{k}": float(v) for k, v in enumerate(res.predicted[0])}
+    v.update({f"py{k}": float(v) for k, v in enumerate(res.predicted[1])})
+    v.update(solve_ms=1e3 * res.solve_time_s,
+             status=float(("ok", "fallback", "stop").index(res.status)),
+             ref_x_m=float(ref[0]), ref_y_m=float(ref[1]), ref_yaw_rad=float(ref[2]))
+    return v
