@@ -7,8 +7,8 @@ own the physics, :mod:`vehicle_side.stack`):
 2. watchdog: no valid uplink message for ``watchdog_timeout_s``, or an NMPC that failed
    repeatedly → safe stop (the stack decelerates at ``safe_stop_decel_mps2`` while its lane
    keeper holds the lane); resume when messages return;
-3. publish the state if due (30 Hz: the first tick at or after each 1/30 s): the estimate
-   and the actual pose (oracle);
+3. publish the estimate and the actual pose (oracle) if due (30 Hz: the first tick at or
+   after each 1/30 s);
 4. one :meth:`~vehicle_side.stack.VehicleStack.step`, recorded by
    :class:`~vehicle_side.recorder.VehicleRecorder`; telemetry at its own rate.
 """
@@ -24,14 +24,14 @@ import numpy as np
 from common import keys
 from common.config import RunConfig
 from common.messages import ReferencePose, SteerCommand, VehicleState
-from common.metrics import ekf_summary, lap_summary
 from common.runtime import Delivered, Node
 from common.track import Track
 from common.transport import Transport
 from vehicle_side.nmpc import Nmpc
 from vehicle_side.plant import Plant
 from vehicle_side.recorder import VehicleRecorder, ekf_values, nmpc_values, vehicle_values
-from vehicle_side.stack import NMPC_PERIOD_US, TICK_US, VehicleStack, warm_up  # noqa: F401
+from vehicle_side.stack import TICK_US, VehicleStack, warm_up  # noqa: F401
+from vehicle_side.watchdog import Watchdog
 
 
 class VehicleNode(Node):
@@ -47,14 +47,15 @@ class VehicleNode(Node):
                          wall_origin_unix_us=cfg.wall_origin_unix_us)
         self.cfg, self.vc, self.out_dir, self.track = cfg, cfg.vehicle, out_dir, track
         self.stack = VehicleStack.from_config(cfg, track, plant, nmpc)
+        self.watchdog = Watchdog(self.vc.watchdog_timeout_s)
         self.state = self.stack.initial()
-        self.rng = np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(3)[2])
+        self.rng = np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(3)[2])  # sensors
         self.recorder = VehicleRecorder(out_dir / "vehicle_traj.csv" if out_dir else None)
         self.inbox = self.add_inbox(keys.UP, (SteerCommand, ReferencePose))
         self.down = self.add_outbox(keys.DOWN)
-        v_ref = self.stack.v_ref
         self.s_end = self.vc.s_end_m or track.length_m - 0.5
-        self.max_time_us = int(1e6 * (self.vc.max_time_s or 3.0 * track.length_m / v_ref + 10))
+        self.max_time_us = int(1e6 * (self.vc.max_time_s
+                                      or 3.0 * track.length_m / self.stack.v_ref + 10.0))
         self.state_period_us = 1e6 / self.vc.state_rate_hz
         rate = self.vc.telemetry_rate_hz
         self._telemetry_period_us = 1e6 / rate if rate > 0 else math.inf
@@ -64,7 +65,7 @@ class VehicleNode(Node):
         self.newest: Delivered | None = None
         self.safe_stops = self.stale = self.processed = 0
         self._pub_due_us = self._next_pub_us()
-        self.summary: dict | None = None
+        self.summary: dict | None = None  # the result, once finished (taken in-process)
 
     # -- schedule --------------------------------------------------------------------------
     def next_tick_us(self) -> int | None:
@@ -86,7 +87,11 @@ class VehicleNode(Node):
                 self.newest, self._newest_taken_us, self.last_valid_us = d, t_us, t_us
             else:
                 self.stale += 1
-        self._watchdog(t_us)
+        self.safe_stop, change = self.watchdog.check(self.safe_stop, t_us, self.last_valid_us,
+                                                     self.state.nmpc_stop)
+        if change is not None:
+            self.safe_stops += change[0] == "safe_stop"
+            self.event(*change)
         before, newest = self.state, self.newest
         est = self.stack.estimate(before)
         if t_us >= self._pub_due_us:
@@ -101,17 +106,17 @@ class VehicleNode(Node):
             self._pub_due_us = self._next_pub_us()
         self.state, out = self.stack.step(before, t_us, est, newest and newest.msg,
                                           self.safe_stop, self.rng)
-        for kind, text in out.events:
-            self.event(kind, text)
+        for event in out.events:
+            self.event(*event)
         row = self.recorder.record(t_us, before, self.state, est, out, self.safe_stop)
+        if out.nmpc is not None and t_us >= self._nmpc_telemetry_next:  # (the values are
+            self._nmpc_telemetry_next += self._telemetry_period_us  # built if listened to)
+            self.telemetry(t_us, "nmpc", lambda: nmpc_values(out.nmpc, out.ref))
         if t_us >= self._telemetry_next:
             self._telemetry_next += self._telemetry_period_us
             self.telemetry(t_us, "vehicle", lambda: vehicle_values(row))
             if self.state.ekf is not None:
                 self.telemetry(t_us, "ekf", lambda: ekf_values(self.state))
-        if out.nmpc is not None and t_us >= self._nmpc_telemetry_next:
-            self._nmpc_telemetry_next += self._telemetry_period_us
-            self.telemetry(t_us, "nmpc", lambda: nmpc_values(out.nmpc, out.ref))
         self._tick_us = t_us + TICK_US
         s, dy = out.proj.s_m, abs(out.proj.dy_m)
         off = self.vc.off_course_m > 0 and dy > self.vc.off_course_m
@@ -120,40 +125,16 @@ class VehicleNode(Node):
             if off:
                 self.event("info", f"off course: |dY| = {dy:.1f} m at s = {s:.1f} m; run ended")
 
-    def _watchdog(self, t_us: int) -> None:
-        silent = t_us - self.last_valid_us > self.vc.watchdog_timeout_s * 1e6
-        nmpc_stop = self.state.nmpc_stop
-        if (silent or nmpc_stop) and not self.safe_stop:
-            self.safe_stop, self.safe_stops = True, self.safe_stops + 1
-            why = (f"no valid uplink message for {(t_us - self.last_valid_us) / 1e3:.0f} ms"
-                   if silent else "the NMPC failed repeatedly")
-            self.event("safe_stop", f"{why}: stopping in lane")
-        elif not (silent or nmpc_stop) and self.safe_stop:
-            self.safe_stop = False
-            self.event("resume", "uplink messages are back: resuming")
-
-    # -- the end ---------------------------------------------------------------------------
-    def trajectory(self) -> dict[str, np.ndarray]:
-        """The recorded 100 Hz trajectory as named columns."""
-        return self.recorder.trajectory()
-
     def result(self) -> dict:
         """The vehicle's part of the run summary (the machine-dependent fields are those in
         ``tools.runner.WALL_FIELDS``: loop time, NMPC solve times, ``compute_s``)."""
-        tr, rec = self.trajectory(), self.recorder
-        ekf = ekf_summary(self.track, tr, int(round(0.3e6 / TICK_US))) if (
-            self.cfg.mode == "srpt-ekf") else None
-        if ekf is not None:
-            ekf.update(resets=rec.ekf_resets, noise_set=self.cfg.noise_set)
         return {"completed": self.completed, "off_course": self.off_course,
-                "sim_time_s": float(self._tick_us / 1e6), **lap_summary(self.track, tr),
-                "safe_stops": self.safe_stops,
+                "sim_time_s": float(self._tick_us / 1e6),
+                **self.recorder.summary(self.track, self.cfg), "safe_stops": self.safe_stops,
                 "vehicle_messages": {"sent": self.down.sent, "processed": self.processed,
                                      "stale": self.stale, "rejected": self.inbox.rejected},
                 "events": [list(e) for e in self.events],
-                "loop_wall_time_s": self.loop_wall_time_s,
-                "nmpc": rec.nmpc_summary(NMPC_PERIOD_US), "ekf": ekf,
-                "compute_s": dict(rec.compute_s, nmpc=float(np.sum(rec.nmpc_times)))}
+                "loop_wall_time_s": self.loop_wall_time_s}
 
     def close(self) -> None:
         """Also after an exception: the trajectory rows so far reach the file."""
@@ -164,7 +145,6 @@ class VehicleNode(Node):
         super().finish()
         self.recorder.close()
         self.summary = self.result()
-        """The result, once the run has finished (an in-process launcher takes it here)."""
         if self.out_dir:  # for a launcher in another process (tools.runner.summarize)
             (self.out_dir / "vehicle_result.json").write_text(
                 json.dumps(self.summary, indent=2) + "\n")

@@ -1,11 +1,13 @@
 """What the vehicle records of a run: the 100 Hz trajectory, its CSV, counters, telemetry.
 
 :class:`VehicleRecorder` takes one row per tick from the stack's state before and after the
-step (:mod:`vehicle_side.stack`), keeps the rows in blocks of :data:`BLOCK_ROWS` and
-writes each full block to ``vehicle_traj.csv`` (so a crash loses at most one block). The
-CSV holds ``repr`` of each value as a Python float: exact, and the same bytes whichever
-process or transport ran the lap. The scoring of the recorded lap is
-:func:`common.metrics.vehicle_summary`.
+step (:mod:`vehicle_side.stack`) and keeps the rows in numpy blocks of :data:`BLOCK_ROWS`.
+``vehicle_traj.csv`` is written when the recorder is closed — at the run's end, and also
+after an exception or a SIGTERM (the node's ``close``), not after a SIGKILL: formatting the
+numbers costs more than a tick's Python, so it stays out of the tick loop. The CSV holds
+``repr`` of each value as a Python float: exact, and the same bytes whichever process or
+transport ran the lap. The scores of the recorded lap come from :mod:`common.metrics`
+(:meth:`VehicleRecorder.summary`).
 """
 
 from __future__ import annotations
@@ -15,11 +17,20 @@ from pathlib import Path
 
 import numpy as np
 
-from common.metrics import nmpc_summary
+from common.config import RunConfig
+from common.metrics import ekf_summary, lap_summary, nmpc_summary
+from common.track import Track
 from vehicle_side.ekf import X as EX
 from vehicle_side.nmpc import NmpcResult
 from vehicle_side.plant import S, Y
-from vehicle_side.stack import Estimate, StackState, StepOutput, side_slip_rad
+from vehicle_side.stack import (
+    NMPC_PERIOD_US,
+    TICK_US,
+    Estimate,
+    StackState,
+    StepOutput,
+    side_slip_rad,
+)
 
 TRAJ_COLUMNS = ("t_s", "x_m", "y_m", "yaw_rad", "speed_mps", "lat_speed_mps",
                 "yaw_rate_radps", "steer_rad", "steer_rate_radps", "ay_mps2", "accel_cmd_mps2",
@@ -30,8 +41,8 @@ TRAJ_COLUMNS = ("t_s", "x_m", "y_m", "yaw_rad", "speed_mps", "lat_speed_mps",
 """Columns of ``vehicle_traj.csv`` (100 Hz, SI units): the actual state at each tick, the
 commands, the projection on the centre line, and the vehicle's estimate (``est_*``: the
 EKF in srpt-ekf, the actual state otherwise)."""
-BLOCK_ROWS = 100
-"""Rows per block: written to the CSV together (1 s at 100 Hz)."""
+BLOCK_ROWS = 1000
+"""Rows per block of the in-memory trajectory (10 s at 100 Hz)."""
 
 _SX, _SY, _SYAW, _SU, _SV, _SR, _SSTEER = map(int, (S.X, S.Y, S.YAW, S.U, S.V, S.R, S.STEER))
 _YSTEER_RATE, _YAY, _YFYF, _YFYR = map(int, (Y.STEER_RATE, Y.AY, Y.FY_FRONT, Y.FY_REAR))
@@ -43,10 +54,7 @@ class VehicleRecorder:
     def __init__(self, path: Path | None):
         self._rows: list[tuple] = []
         self._blocks: list[np.ndarray] = []
-        self._file = None
-        if path is not None:
-            self._file = open(path, "w", newline="")  # noqa: SIM115 (closed in close())
-            csv.writer(self._file).writerow(TRAJ_COLUMNS)
+        self.path = path
         self.nmpc_times: list[float] = []
         self.nmpc_fallbacks = self.nmpc_stops = self.bad_refs = self.ekf_resets = 0
         self.compute_s = {"plant": 0.0, "track": 0.0, "ekf": 0.0}
@@ -80,15 +88,10 @@ class VehicleRecorder:
         return row
 
     def _flush(self) -> None:
-        """The pending rows become a block (and lines of the CSV)."""
-        if not self._rows:
-            return
-        block = np.array(self._rows, dtype=float).reshape(-1, len(TRAJ_COLUMNS))
-        self._rows = []
-        self._blocks.append(block)
-        if self._file is not None:
-            self._file.write("".join(",".join(map(repr, r)) + "\r\n" for r in block.tolist()))
-            self._file.flush()
+        """The pending rows become a block."""
+        if self._rows:
+            self._blocks.append(np.array(self._rows, dtype=float).reshape(-1, len(TRAJ_COLUMNS)))
+            self._rows = []
 
     def trajectory(self) -> dict[str, np.ndarray]:
         """The recorded 100 Hz trajectory as named columns."""
@@ -97,16 +100,31 @@ class VehicleRecorder:
                else np.zeros((0, len(TRAJ_COLUMNS))))
         return {name: arr[:, i] for i, name in enumerate(TRAJ_COLUMNS)}
 
-    def nmpc_summary(self, period_us: int) -> dict:
-        return nmpc_summary(self.nmpc_times, period_us / 1e3, self.nmpc_fallbacks,
-                            self.nmpc_stops, self.bad_refs)
+    def summary(self, track: Track, cfg: RunConfig) -> dict:
+        """Scores of the recorded lap (:mod:`common.metrics`): the lap's, the NMPC's, the
+        EKF's (srpt-ekf) and the wall time of the cores."""
+        tr = self.trajectory()
+        ekf = None
+        if cfg.mode == "srpt-ekf":
+            ekf = ekf_summary(track, tr, int(round(0.3e6 / TICK_US)))  # the 0.3 s window
+            if ekf is not None:
+                ekf.update(resets=self.ekf_resets, noise_set=cfg.noise_set)
+        return {**lap_summary(track, tr),
+                "nmpc": nmpc_summary(self.nmpc_times, NMPC_PERIOD_US / 1e3,
+                                     self.nmpc_fallbacks, self.nmpc_stops, self.bad_refs),
+                "ekf": ekf, "compute_s": dict(self.compute_s, nmpc=float(np.sum(self.nmpc_times)))}
 
     def close(self) -> None:
-        """Write the pending rows and close the CSV (also after an exception)."""
+        """Write the CSV (once; csv dialect excel: ``\\r\\n`` line ends)."""
+        if self.path is None:
+            return
+        path, self.path = self.path, None
         self._flush()
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        line = ",".join(["%r"] * len(TRAJ_COLUMNS)) + "\r\n"
+        with open(path, "w", newline="") as f:
+            csv.writer(f).writerow(TRAJ_COLUMNS)
+            for block in self._blocks:  # one format per block: the floats' repr
+                f.write((line * len(block)) % tuple(block.ravel().tolist()))
 
 
 def vehicle_values(row: tuple) -> dict[str, float]:

@@ -98,16 +98,16 @@ class Estimate(NamedTuple):
                    y[_YFYF], y[_YFYR], x[_SSTEER])
 
 
-def nmpc_start(est: Estimate) -> np.ndarray:
+def nmpc_start(est: Estimate, lat_speed_mps: float | None = None) -> np.ndarray:
     """The NMPC's start state (layout :class:`~vehicle_side.nmpc.NS`) from an estimate.
 
-    The lateral speed is V_x tan β, the EKF's kinematics. With the actual state it is a
-    round trip (u, v) → β → u tan β, equal to v to rounding (|u| ≥ 0.01 m/s); kept so for
-    now because it is what the reference laps were recorded with.
+    The lateral speed is ``lat_speed_mps`` where the actual state is known (srpt-actual),
+    else V_x tan β from the EKF's side slip (its kinematics, eq. ``eq statesDot``).
     """
     z = np.empty(len(NS))
     z[NS.X], z[NS.Y], z[NS.YAW], z[NS.VX] = est.x_m, est.y_m, est.yaw_rad, est.speed_mps
-    z[NS.VY] = est.speed_mps * math.tan(est.beta_rad)
+    z[NS.VY] = (est.speed_mps * math.tan(est.beta_rad) if lat_speed_mps is None
+                else lat_speed_mps)
     z[NS.R], z[NS.STEER] = est.yaw_rate_radps, est.steer_rad
     return z
 
@@ -261,7 +261,8 @@ class VehicleStack:
             else:
                 since = (t_us - last_solve) / 1e6 if last_solve is not None else 0.0
                 last_solve = t_us
-                nmpc_state, res = self.nmpc.solve(nmpc_state, nmpc_start(est), ref[:3],
+                v = None if state.ekf is not None else state.xl[_SV]  # the actual v: no round trip
+                nmpc_state, res = self.nmpc.solve(nmpc_state, nmpc_start(est, v), ref[:3],
                                                   ref[3], since)
                 u_nmpc = (res.steer_rate_radps, res.accel_mps2)
                 if res.status == "ok":
