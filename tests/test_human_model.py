@@ -18,7 +18,6 @@ from operator_side.human_model import (
     decide_reference,
     lookahead_distance,
     round_trip_from_echo,
-    vehicle_reference_from_relative,
 )
 
 TRACK = Track.default()
@@ -119,8 +118,8 @@ def test_straight_drifted_estimate_global_and_relative():
     assert_pose(rel.pose, REL_X, REL_Y, -0.1)
     assert rel.d == dec.d and rel.c == dec.c
     # The vehicle composes the relative pose onto its estimate at the basis time stamp.
-    assert_pose(vehicle_reference_from_relative(rel.pose, EST_DRIFT), *GLOBAL_DRIFT)
-    assert_pose(vehicle_reference_from_relative(rel.pose, C_PRIME), 9.8, 0.0, 0.0)
+    assert_pose(EST_DRIFT.compose(rel.pose), *GLOBAL_DRIFT)
+    assert_pose(C_PRIME.compose(rel.pose), 9.8, 0.0, 0.0)
 
 
 def test_straight_clipped_at_track_end():
@@ -163,7 +162,7 @@ def test_arc_drifted_estimate_relative_equals_global():
     est = cp.compose(Pose2(0.4, -0.7, -0.05))
     glob = decide_reference(TRACK, cp, est, 6.0, 0.3, P).pose
     rel = decide_reference(TRACK, cp, est, 6.0, 0.3, P_REL).pose
-    same_pose_mod_2pi(vehicle_reference_from_relative(rel, est), glob, tol=1e-12)
+    same_pose_mod_2pi(est.compose(rel), glob, tol=1e-12)
     # X̂_Ref relative to the estimate is the same correction term as D relative to C′.
     same_pose_mod_2pi(glob.relative_to(est), rel, tol=1e-9)
 

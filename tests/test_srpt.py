@@ -22,7 +22,7 @@ from common.runtime import read_log
 from common.track import Track
 from tools import runner
 from vehicle_side.nmpc import KKT_TOL, NMPC_RATE_HZ, Nmpc, NmpcParams, NmpcState, kkt_check
-from vehicle_side.node import TRAJ_COLUMNS
+from vehicle_side.recorder import TRAJ_COLUMNS
 from vehicle_side.plant import Plant, S, Y, initial_state, rate_input, uniform_env
 
 V_REF = 22 / 3.6
@@ -82,7 +82,8 @@ def region_mask(track, traj, name):
 
 
 def nmpc_x0(x):
-    """The NMPC's state from the plant's (as ``VehicleNode._run_nmpc`` builds it)."""
+    """The NMPC's state from the plant's (as ``vehicle_side.stack.nmpc_start`` builds it
+    from the actual state)."""
     return np.array([x[S.X], x[S.Y], x[S.YAW], x[S.U], x[S.V], x[S.R], x[S.STEER]])
 
 
