@@ -353,7 +353,7 @@ def test_solve_falls_back_then_asks_to_stop(nmpc, monkeypatch):
     fail["on"] = True
     state, res = nmpc.solve(NmpcState(), x0, ref, V_REF, DT_NMPC)
     assert res.status == "fallback" and state.failures == 1
-    assert (res.steer_rate_radps, res.accel_mps2) == (0.0, nmpc.p.accel_min_mps2)
+    assert (res.steer_rate_radps, res.accel_mps2) == (0.0, nmpc.vp.accel_min_mps2)
 
 
 def test_nmpc_from_above_the_speed_cap_brakes_without_failing(nmpc):

@@ -113,7 +113,8 @@ def test_step_is_pure(mode, plant, nmpc):
     np.testing.assert_array_equal(mid.x, snapshot[0])
     if mid.ekf is not None:
         np.testing.assert_array_equal(mid.ekf.x, snapshot[1])
-    assert mid.history == snapshot[2] and len(a_state.history) == 55
+    assert mid.history == snapshot[2]
+    assert len(a_state.history) == (55 if mode == "srpt-ekf" else 0)
 
 
 def test_relative_reference_is_composed_onto_the_estimate_at_its_basis(plant, nmpc):

@@ -3,7 +3,7 @@
 Records one lap with actual states (srpt-actual, in-process, virtual clock), adds Gaussian
 measurement noise (noise set 1), and minimises J of eq. ``costFmincon`` over the variances
 of β, ψ̇, F_yF, F_yR, δ, V_x with scipy.optimize; prints the tuned diagonal beside the
-paper's and both costs.
+paper's and both costs, and the ``[vehicle.ekf]`` table that runs with it.
 """
 
 from __future__ import annotations
@@ -63,4 +63,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name:<10}{p:>12.4g}{s0:>12.4g}{t:>12.4g}")
         print(f"J: paper {result['J_paper']:.5f}, start {result['J_start']:.5f}, tuned "
               f"{result['J_tuned']:.5f} ({result['evaluations']} evaluations)")
+        from common.config import toml_dumps
+
+        print("for a run config (--config FILE):\n"
+              + toml_dumps({"vehicle": {"ekf": {"q_diag": result["q_diag"]}}}).strip())
     return 0

@@ -108,6 +108,7 @@ def tune(rec: Recording, start_std=None, maxiter: int = 80) -> dict:
         "paper_std": paper_std.tolist(),
         "start_std": start.tolist(),
         "tuned_std": tuned.tolist(),
+        "q_diag": list(with_std(base, tuned).q_diag),  # the run config's vehicle.ekf.q_diag
         "J_paper": cost(rec, with_std(base, paper_std)),
         "J_start": objective(np.log10(start)),
         "J_tuned": float(res.fun),

@@ -65,10 +65,11 @@ class VehicleRecorder:
         """Append the tick's row (the state before the step, the commands, the outputs
         after it) and count what the step did; returns the row."""
         xp, yp, yl = before.xl, before.yl, after.yl
+        # β of the actual state: the estimate's when it is the actual state
+        beta = est.beta_rad if before.ekf is None else side_slip_rad(xp[_SU], xp[_SV])
         row = (t_us / 1e6, xp[_SX], xp[_SY], xp[_SYAW], xp[_SU], xp[_SV], xp[_SR],
                xp[_SSTEER], yl[_YSTEER_RATE], yl[_YAY], out.accel, out.steer_cmd,
-               out.proj.s_m, out.proj.dy_m, safe_stop, side_slip_rad(xp[_SU], xp[_SV]),
-               yp[_YFYF], yp[_YFYR], *est)
+               out.proj.s_m, out.proj.dy_m, safe_stop, beta, yp[_YFYF], yp[_YFYR], *est)
         rows = self._rows
         rows.append(row)
         if len(rows) == BLOCK_ROWS:

@@ -134,7 +134,7 @@ class StackState:
     lk_hint: int | None = None
     """The same for the lane keeper's look-ahead point."""
     history: tuple[tuple[int, float, float, float], ...] = ()
-    """(t_us, x, y, ψ) of the estimate at each tick, the last :data:`HISTORY_TICKS`."""
+    """SRPT: (t_us, x, y, ψ) of the estimate at each tick, the last :data:`HISTORY_TICKS`."""
 
 
 class StepOutput(NamedTuple):
@@ -195,11 +195,13 @@ class VehicleStack:
     @classmethod
     def from_config(cls, cfg: RunConfig, track: Track, plant: Plant | None = None,
                     nmpc: Nmpc | None = None) -> VehicleStack:
-        """The stack of a run (``plant``, ``nmpc``: compiled objects to reuse)."""
+        """The stack of a run (``plant``, ``nmpc``: compiled objects to reuse; an ``nmpc``
+        built for other weights, solver or vehicle than ``cfg``'s is not used)."""
         plant = plant or Plant()
         vc, srpt = cfg.vehicle, cfg.mode.startswith("srpt")
-        if srpt and nmpc is None:
-            nmpc = Nmpc(plant.params, NmpcParams(weights=vc.nmpc, qp_solver=vc.nmpc_qp_solver))
+        wanted = NmpcParams(weights=vc.nmpc, qp_solver=vc.nmpc_qp_solver)
+        if srpt and (nmpc is None or nmpc.p != wanted or nmpc.vp != plant.params):
+            nmpc = Nmpc(plant.params, wanted)
         noise = ekf_params = None
         if cfg.mode == "srpt-ekf":
             noise = noise_set(cfg.noise_set)
@@ -250,7 +252,9 @@ class VehicleStack:
         if not (math.isfinite(est.x_m) and math.isfinite(est.y_m)
                 and math.isfinite(est.yaw_rad)):
             Pose2(est.x_m, est.y_m, est.yaw_rad)  # raises the ValueError naming the field
-        history = state.history[1 - HISTORY_TICKS:] + ((t_us, est.x_m, est.y_m, est.yaw_rad),)
+        history = state.history  # only the SRPT modes place references
+        if self.srpt:
+            history = history[1 - HISTORY_TICKS:] + ((t_us, est.x_m, est.y_m, est.yaw_rad),)
         events: list[tuple[str, str]] = []
         nmpc_state, u_nmpc, nmpc_stop = state.nmpc, state.u_nmpc, state.nmpc_stop
         last_solve, res, ref, unplaceable, stopped = state.last_solve_us, None, None, False, False
