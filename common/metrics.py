@@ -35,8 +35,8 @@ def region_table(track: Track, s_m: np.ndarray, dy_m: np.ndarray,
                 "samples": n,
             }
         else:
-            table[region.name] = {"dy_max_m": float("nan"), "dy_rms_m": float("nan"),
-                                  "v_mean_mps": float("nan"), "samples": 0}
+            table[region.name] = {"dy_max_m": math.nan, "dy_rms_m": math.nan,
+                                  "v_mean_mps": math.nan, "samples": 0}
     return table
 
 
@@ -111,15 +111,17 @@ def ekf_summary(track: Track, tr: dict[str, np.ndarray], lag: int) -> dict | Non
     win_region = track.region_index(tr["s_m"][lag:])
     reg = track.region_index(tr["s_m"])
 
-    def mx(a, m):
-        return float(np.max(a[m])) if np.any(m) else math.nan
+    def mx(a, m, scale=1.0):  # math.nan itself when empty: summaries compare equal
+        return scale * float(np.max(a[m])) if np.any(m) else math.nan
+
+    deg = 180.0 / math.pi
 
     def stats(sel, wsel):
-        return {"beta_err_max_deg": math.degrees(mx(beta_err, sel)),
+        return {"beta_err_max_deg": mx(beta_err, sel, deg),
                 "yawrate_err_max_radps": mx(r_err, sel),
                 "window_0p3s": {"dx_max_m": mx(np.abs(dx), wsel),
                                 "dy_max_m": mx(np.abs(dy), wsel),
-                                "dpsi_max_deg": math.degrees(mx(np.abs(dpsi), wsel))}}
+                                "dpsi_max_deg": mx(np.abs(dpsi), wsel, deg)}}
 
     out = stats(np.ones_like(reg, bool), np.ones_like(win_region, bool))
     out["regions"] = {r.name: stats(reg == k, win_region == k)

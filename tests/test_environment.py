@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from common.lookahead import LookaheadParams, lookahead_steer
 from common.metrics import region_table
 from common.track import Track
-from common.lookahead import LookaheadParams, lookahead_steer
 from vehicle_side.environment import RoadEnvironment
 from vehicle_side.params import VehicleParams
 from vehicle_side.plant import E, initial_state

@@ -20,12 +20,23 @@ V_REF = 22 / 3.6
 SHORT = ["vehicle.s_end_m=75.0"]  # A, B and the start of C: ~12 s simulated
 
 
+def same(a, b) -> bool:
+    """Equal values, NaN equal to NaN (a region the lap did not reach has NaN scores)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(map(same, a, b))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a):
+        return math.isnan(b)
+    return a == b
+
+
 def compare_runs(a: dict, b: dict) -> None:
     """Two summaries and trajectories are identical but for wall time and naming."""
     skip = set(runner.WALL_FIELDS) | {"transport", "run_id", "run_dir"}
     for key in a:
         if key not in skip:
-            assert a[key] == b[key], key
+            assert same(a[key], b[key]), key
     ta = (Path(a["run_dir"]) / "vehicle_traj.csv").read_bytes()
     tb = (Path(b["run_dir"]) / "vehicle_traj.csv").read_bytes()
     assert ta == tb

@@ -22,8 +22,8 @@ from common.runtime import read_log
 from common.track import Track
 from tools import runner
 from vehicle_side.nmpc import KKT_TOL, NMPC_RATE_HZ, Nmpc, NmpcParams, NmpcState, kkt_check
-from vehicle_side.recorder import TRAJ_COLUMNS
 from vehicle_side.plant import Plant, S, Y, initial_state, rate_input, uniform_env
+from vehicle_side.recorder import TRAJ_COLUMNS
 
 V_REF = 22 / 3.6
 STEER_RATE_MAX = math.radians(20.0)

@@ -50,7 +50,8 @@ class VehicleNode(Node):
         self.watchdog = Watchdog(self.vc.watchdog_timeout_s)
         self.state = self.stack.initial()
         self.rng = np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(3)[2])  # sensors
-        self.recorder = VehicleRecorder(out_dir / "vehicle_traj.csv" if out_dir else None)
+        self.recorder = VehicleRecorder(out_dir / "vehicle_traj.csv" if out_dir else None,
+                                        live=cfg.clock == "wall")
         self.inbox = self.add_inbox(keys.UP, (SteerCommand, ReferencePose))
         self.down = self.add_outbox(keys.DOWN)
         self.s_end = self.vc.s_end_m or track.length_m - 0.5
@@ -136,8 +137,7 @@ class VehicleNode(Node):
                 "events": [list(e) for e in self.events],
                 "loop_wall_time_s": self.loop_wall_time_s}
 
-    def close(self) -> None:
-        """Also after an exception: the trajectory rows so far reach the file."""
+    def close(self) -> None:  # also after an exception: the rows so far reach the file
         self.recorder.close()
         super().close()
 

@@ -1,13 +1,14 @@
 """What the vehicle records of a run: the 100 Hz trajectory, its CSV, counters, telemetry.
 
 :class:`VehicleRecorder` takes one row per tick from the stack's state before and after the
-step (:mod:`vehicle_side.stack`) and keeps the rows in numpy blocks of :data:`BLOCK_ROWS`.
-``vehicle_traj.csv`` is written when the recorder is closed — at the run's end, and also
-after an exception or a SIGTERM (the node's ``close``), not after a SIGKILL: formatting the
-numbers costs more than a tick's Python, so it stays out of the tick loop. The CSV holds
-``repr`` of each value as a Python float: exact, and the same bytes whichever process or
-transport ran the lap. The scores of the recorded lap come from :mod:`common.metrics`
-(:meth:`VehicleRecorder.summary`).
+step (:mod:`vehicle_side.stack`) and keeps the rows in numpy blocks. ``vehicle_traj.csv``
+is written ``live`` (the wall clock: each block of :data:`LIVE_ROWS` rows as it fills, so
+that one can watch a run and a kill loses at most a second) or when the recorder is closed
+(the virtual clock: formatting the numbers costs more than a tick's Python, so it stays out
+of the tick loop; written also after an exception or a SIGTERM, not after a SIGKILL —
+the node's message log has every state sent). The CSV holds ``repr`` of each value as a
+Python float: exact, and the same bytes whichever process or transport ran the lap. The
+scores of the recorded lap come from :mod:`common.metrics` (:meth:`VehicleRecorder.summary`).
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ commands, the projection on the centre line, and the vehicle's estimate (``est_*
 EKF in srpt-ekf, the actual state otherwise)."""
 BLOCK_ROWS = 1000
 """Rows per block of the in-memory trajectory (10 s at 100 Hz)."""
+LIVE_ROWS = 100
+"""Rows per block written at once in a ``live`` recording (1 s at 100 Hz)."""
 
 _SX, _SY, _SYAW, _SU, _SV, _SR, _SSTEER = map(int, (S.X, S.Y, S.YAW, S.U, S.V, S.R, S.STEER))
 _YSTEER_RATE, _YAY, _YFYF, _YFYR = map(int, (Y.STEER_RATE, Y.AY, Y.FY_FRONT, Y.FY_REAR))
@@ -51,10 +54,17 @@ _YSTEER_RATE, _YAY, _YFYF, _YFYR = map(int, (Y.STEER_RATE, Y.AY, Y.FY_FRONT, Y.F
 class VehicleRecorder:
     """Trajectory rows, the CSV file (``path``, or none) and the run's counters."""
 
-    def __init__(self, path: Path | None):
+    def __init__(self, path: Path | None, live: bool = False):
         self._rows: list[tuple] = []
         self._blocks: list[np.ndarray] = []
-        self.path = path
+        self._block_rows = LIVE_ROWS if live else BLOCK_ROWS
+        self._live = live
+        self._file = None
+        if path is not None:
+            self._file = open(path, "w", newline="")  # noqa: SIM115 (closed in close())
+            csv.writer(self._file).writerow(TRAJ_COLUMNS)
+            self._file.flush()
+        self._line = ",".join(["%r"] * len(TRAJ_COLUMNS)) + "\r\n"  # the floats' repr
         self.nmpc_times: list[float] = []
         self.nmpc_fallbacks = self.nmpc_stops = self.bad_refs = self.ekf_resets = 0
         self.compute_s = {"plant": 0.0, "track": 0.0, "ekf": 0.0}
@@ -72,7 +82,7 @@ class VehicleRecorder:
                out.proj.s_m, out.proj.dy_m, safe_stop, beta, yp[_YFYF], yp[_YFYR], *est)
         rows = self._rows
         rows.append(row)
-        if len(rows) == BLOCK_ROWS:
+        if len(rows) == self._block_rows:
             self._flush()
         cost = self.compute_s
         cost["track"] += out.track_s
@@ -89,10 +99,18 @@ class VehicleRecorder:
         return row
 
     def _flush(self) -> None:
-        """The pending rows become a block."""
+        """The pending rows become a block (written at once when ``live``)."""
         if self._rows:
             self._blocks.append(np.array(self._rows, dtype=float).reshape(-1, len(TRAJ_COLUMNS)))
             self._rows = []
+            if self._live:
+                self._write(self._blocks[-1:])
+
+    def _write(self, blocks: list[np.ndarray]) -> None:
+        if self._file is not None:
+            for block in blocks:  # one format per block
+                self._file.write((self._line * len(block)) % tuple(block.ravel().tolist()))
+            self._file.flush()
 
     def trajectory(self) -> dict[str, np.ndarray]:
         """The recorded 100 Hz trajectory as named columns."""
@@ -116,16 +134,15 @@ class VehicleRecorder:
                 "ekf": ekf, "compute_s": dict(self.compute_s, nmpc=float(np.sum(self.nmpc_times)))}
 
     def close(self) -> None:
-        """Write the CSV (once; csv dialect excel: ``\\r\\n`` line ends)."""
-        if self.path is None:
+        """Write what is not written yet and close the CSV (csv dialect excel: ``\\r\\n``
+        line ends); also after an exception."""
+        if self._file is None:
             return
-        path, self.path = self.path, None
         self._flush()
-        line = ",".join(["%r"] * len(TRAJ_COLUMNS)) + "\r\n"
-        with open(path, "w", newline="") as f:
-            csv.writer(f).writerow(TRAJ_COLUMNS)
-            for block in self._blocks:  # one format per block: the floats' repr
-                f.write((line * len(block)) % tuple(block.ravel().tolist()))
+        if not self._live:
+            self._write(self._blocks)
+        self._file.close()
+        self._file = None
 
 
 def vehicle_values(row: tuple) -> dict[str, float]:
