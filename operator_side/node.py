@@ -25,6 +25,7 @@ from pathlib import Path
 from common import keys
 from common.clock import make_clock
 from common.config import RunConfig
+from common.lookahead import LookaheadParams, lookahead_steer
 from common.messages import ReferencePose, SteerCommand, VehicleState
 from common.pose import Pose2
 from common.runtime import Delivered, Node
@@ -36,7 +37,6 @@ from operator_side.human_model import (
     decide_reference,
     round_trip_from_echo,
 )
-from operator_side.lookahead_driver import LookaheadParams, lookahead_steer
 
 
 class OperatorNode(Node):
@@ -133,7 +133,7 @@ class OperatorNode(Node):
                                       "stale": self.stale, "rejected": self.inbox.rejected},
                 "round_trip_s": ({"mean": sum(taus) / len(taus), "min": min(taus),
                                   "max": max(taus)} if taus else None),
-                "events": [list(e) for e in self.events]}
+                "events": [list(e) for e in self.events], "clock_stats": self.clock_stats()}
 
     def finish(self) -> None:
         super().finish()

@@ -22,8 +22,8 @@ from common.runtime import read_log
 from common.track import Track
 from tools import runner
 from vehicle_side.nmpc import KKT_TOL, NMPC_RATE_HZ, Nmpc, NmpcParams, NmpcState, kkt_check
-from vehicle_side.node import TRAJ_COLUMNS
 from vehicle_side.plant import Plant, S, Y, initial_state, rate_input, uniform_env
+from vehicle_side.recorder import TRAJ_COLUMNS
 
 V_REF = 22 / 3.6
 STEER_RATE_MAX = math.radians(20.0)
@@ -82,7 +82,8 @@ def region_mask(track, traj, name):
 
 
 def nmpc_x0(x):
-    """The NMPC's state from the plant's (as ``VehicleNode._run_nmpc`` builds it)."""
+    """The NMPC's state from the plant's (as ``vehicle_side.stack.nmpc_start`` builds it
+    from the actual state)."""
     return np.array([x[S.X], x[S.Y], x[S.YAW], x[S.U], x[S.V], x[S.R], x[S.STEER]])
 
 
@@ -352,7 +353,7 @@ def test_solve_falls_back_then_asks_to_stop(nmpc, monkeypatch):
     fail["on"] = True
     state, res = nmpc.solve(NmpcState(), x0, ref, V_REF, DT_NMPC)
     assert res.status == "fallback" and state.failures == 1
-    assert (res.steer_rate_radps, res.accel_mps2) == (0.0, nmpc.p.accel_min_mps2)
+    assert (res.steer_rate_radps, res.accel_mps2) == (0.0, nmpc.vp.accel_min_mps2)
 
 
 def test_nmpc_from_above_the_speed_cap_brakes_without_failing(nmpc):
