@@ -47,6 +47,8 @@ HISTORY_TICKS = 200
 # plain ints: list indexing at 100 Hz
 _SX, _SY, _SYAW, _SU, _SV, _SR, _SSTEER = map(int, (S.X, S.Y, S.YAW, S.U, S.V, S.R, S.STEER))
 _YSTEER_RATE, _YAY, _YFYF, _YFYR = map(int, (Y.STEER_RATE, Y.AY, Y.FY_FRONT, Y.FY_REAR))
+_NX, _NY, _NYAW, _NVX, _NVY, _NR, _NSTEER = map(int, (NS.X, NS.Y, NS.YAW, NS.VX, NS.VY, NS.R,
+                                                     NS.STEER))
 _EX = [int(i) for i in (EX.X, EX.Y, EX.YAW, EX.VX, EX.BETA, EX.YAW_RATE, EX.FY_F, EX.FY_R,
                         EX.STEER)]
 
@@ -89,13 +91,17 @@ class Estimate(NamedTuple):
 
     def message(self) -> dict[str, float]:
         """The ``est_*`` fields of a :class:`~common.messages.VehicleState`."""
-        return {"est_" + k: v for k, v in zip(self._fields, self, strict=True)}
+        return dict(zip(_MESSAGE_FIELDS, self, strict=True))
 
     @classmethod
     def of_plant(cls, x: list[float], y: list[float]) -> Estimate:
         """From the plant state ``x`` and outputs ``y`` (lists of floats)."""
-        return cls(x[_SX], x[_SY], x[_SYAW], x[_SU], side_slip_rad(x[_SU], x[_SV]), x[_SR],
-                   y[_YFYF], y[_YFYR], x[_SSTEER])
+        u = x[_SU]
+        return cls(x[_SX], x[_SY], x[_SYAW], u, math.atan2(x[_SV], max(abs(u), 0.01)), x[_SR],
+                   y[_YFYF], y[_YFYR], x[_SSTEER])  # β as side_slip_rad
+
+
+_MESSAGE_FIELDS = tuple("est_" + name for name in Estimate._fields)
 
 
 def nmpc_start(est: Estimate, lat_speed_mps: float | None = None) -> np.ndarray:
@@ -105,10 +111,10 @@ def nmpc_start(est: Estimate, lat_speed_mps: float | None = None) -> np.ndarray:
     else V_x tan β from the EKF's side slip (its kinematics, eq. ``eq statesDot``).
     """
     z = np.empty(len(NS))
-    z[NS.X], z[NS.Y], z[NS.YAW], z[NS.VX] = est.x_m, est.y_m, est.yaw_rad, est.speed_mps
-    z[NS.VY] = (est.speed_mps * math.tan(est.beta_rad) if lat_speed_mps is None
-                else lat_speed_mps)
-    z[NS.R], z[NS.STEER] = est.yaw_rate_radps, est.steer_rad
+    z[_NX], z[_NY], z[_NYAW], z[_NVX] = est.x_m, est.y_m, est.yaw_rad, est.speed_mps
+    z[_NVY] = (est.speed_mps * math.tan(est.beta_rad) if lat_speed_mps is None
+               else lat_speed_mps)
+    z[_NR], z[_NSTEER] = est.yaw_rate_radps, est.steer_rad
     return z
 
 
