@@ -8,13 +8,13 @@ from reading a delay trace once at construction, so the same config, seed and se
 Delay models (SI units, seconds)
 --------------------------------
 ``constant``  value_s.
-``gev``       generalised extreme value, shape ξ, loc_s μ, scale_s σ (scipy ``genextreme``
-              with c = −ξ), truncated to [low_s, high_s] by redrawing. The paper's
+``gev``       generalised extreme value, shape ξ, loc_s μ, scale_s σ (as scipy's
+              ``genextreme`` with c = −ξ), truncated to [low_s, high_s] by redrawing. The paper's
               downlink (SPEC §1) is ξ = 0.29, μ = 0.200 s, σ = 0.009 s in [0.169, 0.300] s.
 ``uniform``   on [low_s, high_s].
 ``normal``    mean_s, std_s (jitter), truncated to [low_s, high_s] by redrawing;
               low_s defaults to max(0, mean_s − 4 std_s).
-``pareto``    scipy ``pareto`` with shape b, scale_s, loc_s (minimum loc_s + scale_s),
+``pareto``    as scipy's ``pareto``, shape b, scale_s, loc_s (minimum loc_s + scale_s),
               optionally truncated like ``gev``.
 ``trace``     replay of a CSV with a header (``t_send_s,rtt_ms``, see the CICV5G traces):
               the delay of a message sent at t is the sample in force at t (previous-sample
@@ -27,8 +27,9 @@ Every truncated model's window is intersected with the distribution's support an
 [0, ∞) (delays are never negative); low_s defaults to that support minimum. A window
 holding less than ``MIN_WINDOW_PROB`` of the distribution is rejected at configuration
 time, so the redraw loop (at most ``MAX_DRAWS`` tries) cannot realistically fail.
-Each random draw is ``dist.ppf(rng.random())`` (inverse CDF of one uniform), which does not
-depend on scipy's sampling internals.
+Each random draw is ``dist.ppf(rng.random())``, the inverse CDF of one uniform, with the
+closed forms of :mod:`netem.distributions` (scipy is the tests' reference, not a run-time
+dependency of the proxy).
 
 Trace paths
 -----------
@@ -75,7 +76,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
+
+from netem.distributions import Gev, Normal, Pareto, Uniform
 
 MAX_DRAWS = 1000  #: tries of a truncated delay draw before giving up (RuntimeError)
 MIN_WINDOW_PROB = 0.05  #: least probability of a truncation window; 0.95**1000 ≈ 5e-23 failure
@@ -420,39 +422,21 @@ class LinkConfig:
 
 
 def _truncated(cfg: DelayConfig) -> tuple[Any, float, float, float]:
-    """(frozen scipy dist, window low, window high, probability of the window)."""
+    """(distribution, window low, window high, probability of the window)."""
     low = 0.0
     if cfg.model == "gev":
-        dist = stats.genextreme(c=-cfg.shape, loc=cfg.loc_s, scale=cfg.scale_s)  # c = −ξ
+        dist = Gev(cfg.shape, cfg.loc_s, cfg.scale_s)
     elif cfg.model == "uniform":
-        dist = stats.uniform(loc=cfg.low_s, scale=cfg.high_s - cfg.low_s)
+        dist = Uniform(cfg.low_s, cfg.high_s)
     elif cfg.model == "normal":
-        dist = stats.norm(loc=cfg.mean_s, scale=cfg.std_s)
+        dist = Normal(cfg.mean_s, cfg.std_s)
         low = max(0.0, cfg.mean_s - 4.0 * cfg.std_s)
     else:
-        dist = stats.pareto(cfg.shape, loc=cfg.loc_s or 0.0, scale=cfg.scale_s)
-    s_lo, s_hi = (float(v) for v in dist.support())
+        dist = Pareto(cfg.shape, cfg.scale_s, cfg.loc_s or 0.0)
+    s_lo, s_hi = dist.support()
     lo = max(cfg.low_s if cfg.low_s is not None else low, s_lo, 0.0)
     hi = min(cfg.high_s if cfg.high_s is not None else math.inf, s_hi)
-    return dist, lo, hi, float(dist.cdf(hi) - dist.cdf(lo)) if hi > lo else 0.0
-
-
-class _GevPpf:
-    """The GEV inverse CDF in closed form, ``μ + σ((−ln q)^(−ξ) − 1)/ξ`` (``μ − σ ln(−ln q)``
-    at ξ = 0): scipy's ``genextreme.ppf`` to rounding (tests check 1e-12), without its
-    ~70 µs of argument handling per scalar call — one draw per message adds up. The
-    endpoints q ∈ {0, 1} go to scipy."""
-
-    def __init__(self, shape: float, loc_s: float, scale_s: float, fallback) -> None:
-        self.xi, self.loc, self.scale, self.fallback = shape, loc_s, scale_s, fallback
-
-    def __call__(self, q: float) -> float:
-        if not 0.0 < q < 1.0:
-            return self.fallback(q)
-        t = -math.log(q)
-        if self.xi == 0.0:
-            return self.loc - self.scale * math.log(t)
-        return self.loc + self.scale * math.expm1(-self.xi * math.log(t)) / self.xi
+    return dist, lo, hi, dist.cdf(hi) - dist.cdf(lo) if hi > lo else 0.0
 
 
 class _Constant:
@@ -468,13 +452,8 @@ class _Truncated:
 
     def __init__(self, cfg: DelayConfig) -> None:
         self.dist, self.min_s, self.max_s, self.window_prob = _truncated(cfg)
+        self.ppf = self.dist.ppf
         self.redraws = 0
-        self.ppf = self._scipy_ppf
-        if cfg.model == "gev":
-            self.ppf = _GevPpf(cfg.shape, cfg.loc_s, cfg.scale_s, self._scipy_ppf)
-
-    def _scipy_ppf(self, q: float) -> float:
-        return float(self.dist.ppf(q))
 
     def sample(self, t_send_s: float, rng: np.random.Generator) -> float:
         for _ in range(MAX_DRAWS):

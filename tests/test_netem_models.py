@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
+from netem.distributions import Gev, Normal, Pareto, Uniform
 from netem.models import (
     DelayConfig,
     DuplicateConfig,
@@ -21,7 +22,6 @@ from netem.models import (
     LossConfig,
     RateConfig,
     ReorderConfig,
-    _GevPpf,
 )
 from netem.presets import (
     PRESETS,
@@ -107,12 +107,38 @@ def test_draws_are_inverse_cdf_of_one_uniform_each():
 
 
 @pytest.mark.parametrize("xi", [0.29, 0.0, -0.2, 0.5, 1e-12])
-def test_closed_form_gev_inverse_cdf_is_scipys(xi):
-    dist = stats.genextreme(c=-xi, loc=0.2, scale=0.009)
-    ppf = _GevPpf(xi, 0.2, 0.009, lambda q: float(dist.ppf(q)))
+def test_closed_form_gev_is_scipys(xi):
+    ours, ref = Gev(xi, 0.2, 0.009), stats.genextreme(c=-xi, loc=0.2, scale=0.009)
     q = np.concatenate([np.random.default_rng(5).random(5000), [1e-300, 0.5, 1 - 1e-16]])
-    np.testing.assert_allclose([ppf(v) for v in q], dist.ppf(q), rtol=1e-12)
-    assert ppf(0.0) == dist.ppf(0.0) and ppf(1.0) == dist.ppf(1.0)  # scipy's endpoints
+    np.testing.assert_allclose([ours.ppf(v) for v in q], ref.ppf(q), rtol=1e-12)
+    assert ours.ppf(0.0) == ref.ppf(0.0) and ours.ppf(1.0) == ref.ppf(1.0)  # the endpoints
+    assert ours.support() == pytest.approx(tuple(ref.support()), rel=1e-15)
+    x = ref.ppf(np.linspace(1e-6, 1 - 1e-6, 501))
+    np.testing.assert_allclose([ours.cdf(v) for v in x], ref.cdf(x), rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("ours, ref", [
+    (Uniform(0.02, 0.08), stats.uniform(loc=0.02, scale=0.06)),
+    (Normal(0.05, 0.01), stats.norm(0.05, 0.01)),
+    (Pareto(1.5, 0.01, 0.02), stats.pareto(1.5, loc=0.02, scale=0.01)),
+], ids=["uniform", "normal", "pareto"])
+def test_closed_form_distributions_are_scipys(ours, ref):
+    q = np.concatenate([np.random.default_rng(6).random(5000), [1e-12, 0.5, 1 - 1e-12]])
+    np.testing.assert_allclose([ours.ppf(v) for v in q], ref.ppf(q), rtol=1e-12)
+    assert ours.ppf(0.0) == ref.ppf(0.0) and ours.ppf(1.0) == ref.ppf(1.0)
+    assert ours.support() == tuple(ref.support())
+    x = ref.ppf(np.linspace(1e-6, 1 - 1e-6, 501))
+    np.testing.assert_allclose([ours.cdf(v) for v in x], ref.cdf(x), rtol=1e-12, atol=1e-15)
+
+
+def test_link_model_imports_no_scipy():
+    import subprocess
+    import sys
+
+    code = "import netem.models, sys; print('scipy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1]).stdout
+    assert out.strip() == "False"
 
 
 def test_documented_draw_order_loss_delay_reorder_duplicate():

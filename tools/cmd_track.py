@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from typing import TYPE_CHECKING
 
-from common.track import Track
+if TYPE_CHECKING:
+    from common.track import Track
 
 
 def register(subparsers) -> None:
@@ -29,6 +31,8 @@ def register(subparsers) -> None:
 
 
 def _load(args: argparse.Namespace) -> Track:
+    from common.track import Track
+
     return Track.from_file(args.track) if args.track else Track.default()
 
 

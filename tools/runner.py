@@ -24,9 +24,12 @@ import threading
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from common.config import EndpointConfig, RunConfig, ZenohSettings, to_toml
-from common.track import Track
+
+if TYPE_CHECKING:
+    from common.track import Track
 
 WALL_START_S = 3.0
 """Wall clock: seconds from launch to the run's t = 0 (Zenoh sessions open in ~1.5 s)."""
@@ -38,6 +41,8 @@ lookups, EKF (sensors included), NMPC)."""
 
 
 def load_track(cfg: RunConfig) -> Track:
+    from common.track import Track  # scipy: not for the proxy's process
+
     return Track.from_file(cfg.track) if cfg.track else Track.default()
 
 
