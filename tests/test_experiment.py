@@ -1,4 +1,4 @@
-"""The paper's experiment from run folders (tools/experiment.py, ``srpt experiment-report``)."""
+"""The paper's experiment from run folders (tools/reports/experiment.py, srpt experiment-report)."""
 
 from __future__ import annotations
 
@@ -14,14 +14,15 @@ import pytest
 
 from common.config import load_config
 from tools import cli, runner
-from tools.experiment import (
+from tools.experiment import EXPERIMENT_GRID
+from tools.reports.experiment import (
     EXPERIMENT_FIGURES,
-    EXPERIMENT_GRID,
     ekf_figure_runs,
     fig11_runs,
     write_experiment_report,
 )
-from tools.report import fmt, write_report
+from tools.reports.run import write_report
+from tools.reports.runs import fmt
 
 SHORT = ["vehicle.s_end_m=50"]  # regions A and B, ~8 s simulated
 CASES = [dict(mode="lad", delay="none"), dict(mode="srpt-actual", delay="paper"),

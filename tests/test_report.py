@@ -11,7 +11,8 @@ import pytest
 
 from common.config import load_config
 from tools import cli, runner
-from tools.report import FIGURES, fmt, load_run, write_report
+from tools.reports.run import FIGURES, write_report
+from tools.reports.runs import fmt, load_run
 
 SHORT = ["vehicle.s_end_m=50"]  # regions A and B, ~8 s simulated
 

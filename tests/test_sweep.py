@@ -1,4 +1,4 @@
-"""Parameter sweeps (tools/sweep.py, tools/sweep_spec.py, tools/sweep_report.py, srpt sweep)."""
+"""Parameter sweeps (tools/sweep.py, tools/sweep_spec.py, tools/reports/sweep.py, srpt sweep)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import pytest
 
 from tools import cli, runner
 from tools import sweep as sw
-from tools.sweep_report import select_best, thresholds, write_sweep_report
+from tools.reports.sweep import select_best, thresholds, write_sweep_report
 from tools.sweep_spec import parse_spec, point_config, point_id
 
 # A few seconds of driving each: the look-ahead driver (the fastest mode) over region A.

@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.experiment import write_experiment_report
+    from tools.reports.experiment import write_experiment_report
 
     paths = write_experiment_report(args.run_dirs, args.out)
     for path in paths.values():
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _case_label(row: dict) -> str:
     """A sweep row's case as the report labels it: "srpt-ekf n3, paper (p…)"."""
-    from tools.report import delay_name, mode_name
+    from tools.reports.runs import delay_name, mode_name
 
     return f"{mode_name(row)}, {delay_name(row)} ({row['point_id']})"
 
@@ -72,7 +72,7 @@ def run_experiment(args: argparse.Namespace) -> int:
     import os
     import time
 
-    from tools.experiment import write_experiment_report
+    from tools.reports.experiment import write_experiment_report
     from tools.sweep import run_sweep
 
     t0 = time.perf_counter()

@@ -16,17 +16,11 @@ import signal
 import threading
 from pathlib import Path
 
+from tools.cli_common import add_config_args
+
 ROLES = {"vehicle": "the vehicle node (plant, sensors, control)",
          "operator": "the operator node (look-ahead driver / human model)",
          "netem": "the delay proxy between vehicle and operator"}
-
-
-def add_config_args(p: argparse.ArgumentParser) -> None:
-    """``--config FILE`` and repeatable ``--set key=value``, shared by every command."""
-    p.add_argument("--config", type=Path, default=None, help="run configuration (TOML)")
-    p.add_argument("--set", dest="overrides", action="append", default=[],
-                   metavar="KEY=VALUE", help="override a setting, e.g. vehicle.speed_kph=18 "
-                   "(repeatable; the value is read as TOML)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

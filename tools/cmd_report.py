@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.report import write_report
+    from tools.reports.run import write_report
 
     out = args.out or (args.run_dirs[0] / "report" if len(args.run_dirs) == 1
                        else Path("report"))

@@ -14,7 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
-from tools.cmd_nodes import add_config_args
+from tools.cli_common import add_config_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -53,8 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_sweep_cmd(args: argparse.Namespace) -> int:
+    from tools.reports.sweep import select_best
     from tools.sweep import load_spec, run_sweep
-    from tools.sweep_report import select_best
 
     spec = load_spec(args.spec)
     out = args.out or Path("runs") / "sweeps" / spec.name
@@ -94,7 +94,7 @@ def run_sweep_cmd(args: argparse.Namespace) -> int:
 
 
 def run_report_cmd(args: argparse.Namespace) -> int:
-    from tools.sweep_report import write_sweep_report
+    from tools.reports.sweep import write_sweep_report
 
     paths = write_sweep_report(args.results, args.out, limit_m=args.threshold)
     for path in paths.values():

@@ -24,15 +24,12 @@ import json
 import os
 import resource
 import signal
-import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
-from tools.cmd_nodes import add_config_args
-
-READY_FILE = ".viz_ready"
+from tools.cli_common import add_config_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -145,44 +142,3 @@ def run_viz(args: argparse.Namespace) -> int:
         args.stats.write_text(json.dumps(stats, indent=2) + "\n")
     print(format_cost(stats), flush=True)
     return 0
-
-
-# --- alongside ``srpt run`` (tools/runner.py) -------------------------------------------
-def start_viz_process(run_dir: Path, options, timeout_s: float, env: dict | None = None,
-                      ) -> subprocess.Popen | None:
-    """Start ``srpt viz`` for the run in ``run_dir`` and wait until it has subscribed.
-
-    Never holds the run back: if the bridge fails or is not ready within ``timeout_s``,
-    says so on stderr and returns (the run goes on without, or with a late, bridge).
-    """
-    ready = run_dir / READY_FILE
-    cmd = [sys.executable, "-m", "tools.cli", "viz", "--config", str(run_dir / "config.toml"),
-           "--ready-file", str(ready), "--stats", str(run_dir / "viz_stats.json"),
-           "--timeout", str(timeout_s), *options.cli_args()]
-    with open(run_dir / "viz.stderr", "w") as err:
-        proc = subprocess.Popen(cmd, stdout=err, stderr=subprocess.STDOUT, env=env)
-    deadline = time.monotonic() + timeout_s
-    while not ready.exists():
-        if proc.poll() is not None:
-            print(f"srpt run: the Rerun bridge exited ({proc.returncode}); see "
-                  f"{run_dir / 'viz.stderr'}", file=sys.stderr)
-            return None
-        if time.monotonic() > deadline:
-            print("srpt run: the Rerun bridge is not ready; running without waiting for it",
-                  file=sys.stderr)
-            return proc
-        time.sleep(0.02)
-    ready.unlink(missing_ok=True)
-    return proc
-
-
-def stop_viz_process(proc: subprocess.Popen, grace_s: float = 15.0) -> None:
-    """Let the bridge finish (it exits when the nodes have gone), else stop it."""
-    try:
-        proc.wait(timeout=grace_s)
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()

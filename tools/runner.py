@@ -179,7 +179,7 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                 procs[role] = subprocess.Popen(node_command(role, run_dir), stdout=err,
                                                stderr=subprocess.STDOUT, env=env)
             if role == "netem" and viz is not None:
-                from tools.cmd_viz import start_viz_process
+                from tools.viz_process import start_viz_process
 
                 viz_proc = start_viz_process(run_dir, viz, cfg.zenoh.startup_timeout_s, env)
         end = time.monotonic() + timeout_s
@@ -202,7 +202,7 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                 except subprocess.TimeoutExpired:
                     p.kill()
         if viz_proc is not None:
-            from tools.cmd_viz import stop_viz_process
+            from tools.viz_process import stop_viz_process
 
             stop_viz_process(viz_proc)
 

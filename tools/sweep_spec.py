@@ -92,7 +92,7 @@ class RandomSpec:
 
 @dataclass(frozen=True)
 class Selection:
-    """Pick the value of ``by`` that minimises ``minimise`` (see tools.sweep_report)."""
+    """Pick the value of ``by`` that minimises ``minimise`` (see tools.reports.sweep)."""
 
     by: str
     minimise: tuple[str, ...]

@@ -7,8 +7,8 @@ the whole lap and zoomed into the regions the paper discusses (:data:`HIGHLIGHT`
 cross-wind, where it quotes the β error and the y and ψ window errors; H, slalom, where it
 quotes the x window error).
 
-Kept apart from :mod:`tools.report` to keep one kind of figure per module (STYLE 1);
-:func:`tools.report.write_report` calls it for EKF runs.
+Kept apart from :mod:`tools.reports.run` to keep one kind of figure per module (STYLE 1);
+:func:`tools.reports.run.write_report` calls it for EKF runs.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 
 from common.metrics import window_errors
 from common.track import Track
-from tools.report import region_spans, run_colours
+from tools.reports.figures import region_spans, run_colours
 
 WINDOW_S = 0.3
 """Window of the relative-pose errors, s: the paper's maximum round trip (Figs. 15–16)."""
