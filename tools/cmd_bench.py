@@ -13,6 +13,11 @@ results — and in the tick loop alone, with the NMPC's solve times and the wall
 each numerical core. In-process the Python modules are imported before the timing; over
 Zenoh "overall" includes starting the three node processes.
 
+``srpt bench startup`` imports, in a fresh interpreter per try, what each node process
+(``srpt netem|operator|vehicle``) imports before its loop, and ``srpt --help``'s parser,
+and prints the best wall time of the imports and the best CPU time of the whole
+interpreter (less sensitive to other load on the machine) with the heavy packages loaded.
+
 ``srpt bench proxy`` sends vehicle states through a wall-clock proxy over Zenoh on
 loopback and prints how late they arrive against their send time plus the applied delay
 (:mod:`tools.proxy_accuracy`).
@@ -52,6 +57,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="run folders (default: a temporary folder, removed afterwards)")
     br.add_argument("--json", action="store_true", help="print the figures as JSON")
     br.set_defaults(func=bench_run)
+    bs = bsub.add_parser("startup", help="import time of each node process before its loop")
+    bs.add_argument("--repeat", type=int, default=5,
+                    help="fresh interpreters per role; the best is reported (default 5)")
+    bs.add_argument("--json", action="store_true", help="print the figures as JSON")
+    bs.set_defaults(func=bench_startup)
     bx = bsub.add_parser("proxy", help="wall-clock delivery accuracy of the delay proxy over "
                          "Zenoh on loopback")
     bx.add_argument("--delay", default="paper", help="link preset or file whose downlink is "
@@ -219,6 +229,46 @@ def bench_run(args: argparse.Namespace) -> int:
         if "zenoh_vs_inprocess" in result:
             print(f"zenoh / inprocess: {result['zenoh_vs_inprocess']:.2f} overall, "
                   f"{result['zenoh_vs_inprocess_loop']:.2f} in the loop")
+    return 0
+
+
+#: What ``srpt ROLE`` imports before its loop: the command line, then run_role's imports
+#: (tools/cmd_nodes.py) and the node's module (imported by tools.runner.make_*).
+_NODE_BASE = ("common.config", "common.runtime", "common.zenoh_transport", "tools.runner")
+STARTUP_IMPORTS = {"srpt --help": (),
+                   "netem": (*_NODE_BASE, "netem.presets", "netem.proxy"),
+                   "operator": (*_NODE_BASE, "operator_side.node"),
+                   "vehicle": (*_NODE_BASE, "vehicle_side.node")}
+HEAVY = ("scipy", "scipy.stats", "scipy.optimize", "scipy.spatial", "casadi", "matplotlib",
+         "rerun", "zenoh")
+
+
+def bench_startup(args: argparse.Namespace) -> int:
+    """Best-of-``repeat`` import time per node role, each in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    result: dict = {}
+    for role, modules in STARTUP_IMPORTS.items():
+        code = ("import sys, time; t0 = time.perf_counter(); import tools.cli; "
+                "tools.cli.build_parser(); "
+                + "".join(f"import {m}; " for m in modules)
+                + "dt = time.perf_counter() - t0; "
+                f"print(dt, time.process_time(), *[m for m in {HEAVY!r} if m in sys.modules])")
+        best, cpu, heavy = float("inf"), float("inf"), []
+        for _ in range(args.repeat):
+            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                 check=True).stdout.split()
+            best, cpu, heavy = min(best, float(out[0])), min(cpu, float(out[1])), out[2:]
+        result[role] = {"import_s": best, "process_cpu_s": cpu, "heavy": heavy}
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    base = result["srpt --help"]["import_s"]
+    for role, r in result.items():
+        print(f"{role:>12}: imports {r['import_s']:.3f} s ({r['import_s'] / base:.1f}x srpt "
+              f"--help), process CPU {r['process_cpu_s']:.3f} s, loads "
+              f"{', '.join(r['heavy']) or 'none of ' + ', '.join(HEAVY)}")
     return 0
 
 
