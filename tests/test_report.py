@@ -1,4 +1,4 @@
-"""Reports from run folders (tools/report.py, ``srpt report``)."""
+"""Reports from run folders (tools/reports/run.py, ``srpt report``)."""
 
 from __future__ import annotations
 
