@@ -24,9 +24,12 @@ import threading
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from common.config import EndpointConfig, RunConfig, ZenohSettings, to_toml
-from common.track import Track
+
+if TYPE_CHECKING:
+    from common.track import Track
 
 WALL_START_S = 3.0
 """Wall clock: seconds from launch to the run's t = 0 (Zenoh sessions open in ~1.5 s)."""
@@ -39,6 +42,8 @@ that started late, ``{"overruns": n, "worst_late_ms": x}``)."""
 
 
 def load_track(cfg: RunConfig) -> Track:
+    from common.track import Track  # scipy: not for the proxy's process
+
     return Track.from_file(cfg.track) if cfg.track else Track.default()
 
 
@@ -183,7 +188,7 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                 procs[role] = subprocess.Popen(node_command(role, run_dir), stdout=err,
                                                stderr=subprocess.STDOUT, env=env)
             if role == "netem" and viz is not None:
-                from tools.cmd_viz import start_viz_process
+                from tools.viz_process import start_viz_process
 
                 viz_proc = start_viz_process(run_dir, viz, cfg.zenoh.startup_timeout_s, env)
         end = time.monotonic() + timeout_s
@@ -206,7 +211,7 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                 except subprocess.TimeoutExpired:
                     p.kill()
         if viz_proc is not None:
-            from tools.cmd_viz import stop_viz_process
+            from tools.viz_process import stop_viz_process
 
             stop_viz_process(viz_proc)
 
