@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import types
 import typing
@@ -87,31 +88,133 @@ class OperatorNodeConfig:
 
 @dataclass(frozen=True)
 class EndpointConfig:
-    """Zenoh endpoints of one node."""
+    """Zenoh session of one node: mode, endpoints and (optionally) its own TLS files."""
 
     listen: tuple[str, ...] = ()
+    """Endpoints to listen on, e.g. tls/0.0.0.0:7447."""
     connect: tuple[str, ...] = ()
+    """Endpoints to connect to, e.g. tls/PROXY_HOST:7447."""
+    mode: str = "peer"
+    """Zenoh mode: peer, client or router (which a role may use: :data:`ZENOH_MODES`)."""
+    ca: str = ""
+    """CA certificate (PEM) that this node's peers' certificates must be signed by;
+    empty = ``zenoh.tls_dir``/ca.pem when a TLS directory is given."""
+    cert: str = ""
+    """This node's certificate (PEM); empty = ``zenoh.tls_dir``/ROLE.pem."""
+    key: str = ""
+    """Path of this node's private key (PEM, keep it mode 0600; only the path is ever written
+    to a run folder); empty = ``zenoh.tls_dir``/ROLE-key.pem."""
+
+
+ZENOH_MODES = {"proxy": ("peer", "router"), "vehicle": ("peer", "client"),
+               "operator": ("peer", "client"), "viewer": ("client", "peer")}
+"""Zenoh modes that make sense per role: the proxy is the hub (a router would also route
+between peers: the ACL keeps that harmless); the others are its peers or clients."""
+_LOOPBACK = "127.0.0.1:7447"
 
 
 @dataclass(frozen=True)
 class ZenohSettings:
-    """Zenoh sessions. Defaults: the proxy listens on loopback, the others connect to it."""
+    """Zenoh sessions. Defaults: the proxy listens on loopback, the others connect to it.
+
+    Security (``srpt certs init DIR`` makes the files; see common.zenoh_security):
+    ``tls_dir = "DIR"`` turns on mTLS for every node with ``DIR/ca.pem``, ``DIR/ROLE.pem``
+    and ``DIR/ROLE-key.pem`` (ROLE = vehicle, operator, netem for the proxy, viewer), or
+    give each node's files as ``[zenoh.ROLE] ca/cert/key``; endpoints are then ``tls/…``
+    (endpoints left at their default become ``tls/127.0.0.1:7447``). ``acl = true`` adds
+    access control by certificate name. Files are checked when the node starts (and by
+    ``srpt run`` before any node starts), so each host needs only its own role's files.
+    """
 
     proxy: EndpointConfig = field(default_factory=lambda: EndpointConfig(
-        listen=("tcp/127.0.0.1:7447",)))
+        listen=(f"tcp/{_LOOPBACK}",)))
     vehicle: EndpointConfig = field(default_factory=lambda: EndpointConfig(
-        connect=("tcp/127.0.0.1:7447",)))
+        connect=(f"tcp/{_LOOPBACK}",)))
     operator: EndpointConfig = field(default_factory=lambda: EndpointConfig(
-        connect=("tcp/127.0.0.1:7447",)))
+        connect=(f"tcp/{_LOOPBACK}",)))
+    viewer: EndpointConfig = field(default_factory=lambda: EndpointConfig(mode="client"))
+    """``srpt viz`` and other watchers; no endpoints = the proxy's listen endpoints."""
     multicast_scouting: bool = False
     gossip_scouting: bool = False
     startup_timeout_s: float = 60.0
     """How long a node waits for its peers before giving up, s (a first start on a fresh
     machine compiles the plant and the NMPC, ~7 s; ``srpt run`` compiles before it
     starts the nodes)."""
+    tls_dir: str = ""
+    """Folder of the mTLS files (``srpt certs init DIR``); empty = no TLS unless a node's
+    own files are given."""
+    acl: bool = False
+    """Access control by role (certificate common name); needs mTLS."""
+    json5: dict[str, Any] = field(default_factory=dict)
+    """Raw Zenoh settings for every session, {json5 path: value} (e.g.
+    ``"transport/link/tx/lease" = 3000``), applied after ours; secrets inline are refused."""
+    json5_file: str = ""
+    """A Zenoh JSON5 config file every session starts from (ours are inserted over it)."""
 
     def __post_init__(self):
+        from common.zenoh_security import check_endpoint, check_passthrough
+
         _positive(self, "startup_timeout_s")
+        check_passthrough(self.json5, "zenoh.json5")
+        if self.acl and not self.tls:
+            raise ValueError("zenoh.acl needs mTLS certificates (zenoh.tls_dir, or "
+                             "zenoh.ROLE.ca/cert/key): the ACL names nodes by certificate")
+        if self.acl and any(p == "access_control" or p.startswith("access_control/")
+                            for p in self.json5):
+            raise ValueError("zenoh.json5 sets access_control while zenoh.acl = true: "
+                             "set zenoh.acl = false to give your own")
+        for role, modes in ZENOH_MODES.items():
+            ep: EndpointConfig = getattr(self, role)
+            where = f"zenoh.{role}"
+            if ep.mode not in modes:
+                raise ValueError(f"{where}.mode must be {' or '.join(modes)}, not {ep.mode!r}")
+            if self.tls:  # default loopback endpoints follow the TLS switch
+                swap = {f"tcp/{_LOOPBACK}": f"tls/{_LOOPBACK}"}
+                ep = dataclasses.replace(ep, listen=tuple(swap.get(e, e) for e in ep.listen),
+                                         connect=tuple(swap.get(e, e) for e in ep.connect))
+                object.__setattr__(self, role, ep)
+                if role != "viewer":  # all three files named (not yet checked on disk)
+                    self.tls_files(role)
+            for side in ("listen", "connect"):
+                for e in getattr(ep, side):
+                    check_endpoint(e, f"{where}.{side}", self.tls)
+
+    @property
+    def tls(self) -> bool:
+        """mTLS on: a TLS directory or any node's own TLS file is given."""
+        nodes = [getattr(self, r) for r in ZENOH_MODES]
+        return bool(self.tls_dir) or any(ep.ca or ep.cert or ep.key for ep in nodes)
+
+    def tls_files(self, role: str):
+        """:class:`common.zenoh_security.TlsFiles` of ``role`` (proxy, vehicle, operator,
+        viewer), None without TLS."""
+        from common.zenoh_security import PROXY, tls_files
+
+        ep: EndpointConfig = getattr(self, role)
+        try:
+            return tls_files(self.tls_dir, PROXY if role == "proxy" else role,
+                             ep.ca, ep.cert, ep.key)
+        except ValueError as exc:
+            raise ValueError(f"zenoh.{exc}") from None
+
+    def check_files(self, roles=("proxy", "vehicle", "operator")) -> None:
+        """FileNotFoundError naming the TLS files of ``roles`` that are missing."""
+        for role in roles:
+            files = self.tls_files(role)
+            if files is not None:
+                files.check(f"zenoh.{role}")
+
+    def on_loopback(self, port: int) -> ZenohSettings:
+        """These settings with the proxy on ``127.0.0.1:port`` and the others connecting."""
+        ep = f"{'tls' if self.tls else 'tcp'}/127.0.0.1:{port}"
+        return dataclasses.replace(
+            self, proxy=dataclasses.replace(self.proxy, listen=(ep,), connect=()),
+            vehicle=dataclasses.replace(self.vehicle, listen=(), connect=(ep,)),
+            operator=dataclasses.replace(self.operator, listen=(), connect=(ep,)))
+
+    def default_endpoints(self) -> bool:
+        """Whether the endpoints are the defaults (``srpt run`` then picks a free port)."""
+        return self.on_loopback(7447) == self
 
 
 @dataclass(frozen=True)
@@ -292,15 +395,23 @@ def to_toml(cfg) -> str:
         tables = {k: v for k, v in d.items() if isinstance(v, dict)}
         for k, v in d.items():
             if not isinstance(v, dict):
-                lines.append(f"{k} = {_toml_value(v)}")
+                lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
         for k, v in tables.items():
-            name = f"{prefix}.{k}" if prefix else k
+            name = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
             lines.append("")
             lines.append(f"[{name}]")
             emit(v, name)
 
     emit(to_dict(cfg), "")
     return "\n".join(lines).lstrip() + "\n"
+
+
+def _toml_key(k: str) -> str:
+    """A bare key, or a quoted one (e.g. zenoh.json5's "transport/link/tx/lease")."""
+    return k if _BARE_KEY.fullmatch(k) else _toml_value(k)
+
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 
 
 def _toml_value(v) -> str:
@@ -312,4 +423,6 @@ def _toml_value(v) -> str:
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):  # inside a list or a raw zenoh.json5 value: an inline table
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {v!r} to TOML")

@@ -16,11 +16,12 @@ from dataclasses import dataclass, field
 import zenoh
 
 from common.transport import AliveCallback, Callback, Handle, Transport
+from common.zenoh_security import PROXY, TlsFiles, access_control, session_json5
 
 
 @dataclass(frozen=True)
 class ZenohConfig:
-    """How a node's Zenoh session connects."""
+    """How a node's Zenoh session connects (the JSON5 it gets: :func:`session_json5`)."""
 
     mode: str = "peer"
     listen: tuple[str, ...] = ()
@@ -28,23 +29,45 @@ class ZenohConfig:
     multicast_scouting: bool = False
     gossip_scouting: bool = False
     extra: dict = field(default_factory=dict)
-    """Further Zenoh settings as {json5 path: value}, e.g. TLS or access control."""
+    """Further Zenoh settings as {json5 path: value}, applied last."""
+    tls: TlsFiles | None = None
+    """mTLS files; None = plain links."""
+    access_control: dict | None = None
+    """Zenoh ``access_control`` settings (:func:`common.zenoh_security.access_control`)."""
+    json5_file: str = ""
+    """A Zenoh JSON5 config file to start from (our settings are inserted over it)."""
 
     def __post_init__(self):
-        if self.mode not in ("peer", "client", "router"):
-            raise ValueError(f"zenoh.mode must be peer, client or router, not {self.mode!r}")
-        for ep in (*self.listen, *self.connect):
-            if not isinstance(ep, str) or "/" not in ep:
-                raise ValueError(f"zenoh endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+        self.json5()  # validates mode, endpoints, TLS/ACL and the passthrough
+
+    @classmethod
+    def for_role(cls, settings, role: str, run_id: str, listen: tuple[str, ...] | None = None,
+                 connect: tuple[str, ...] | None = None) -> ZenohConfig:
+        """The session of ``role`` (vehicle, operator, netem/proxy or viewer) as the run
+        file's ``[zenoh]`` section (:class:`common.config.ZenohSettings`) says; ``listen``,
+        ``connect``: endpoints given on the command line instead. FileNotFoundError naming
+        any TLS file that is missing."""
+        section = "proxy" if role in ("proxy", PROXY) else role
+        name = PROXY if section == "proxy" else section
+        ep = getattr(settings, section)
+        tls = settings.tls_files(section)
+        if tls is not None:
+            tls.check(f"zenoh.{section}")
+        return cls(mode=ep.mode, listen=ep.listen if listen is None else tuple(listen),
+                   connect=ep.connect if connect is None else tuple(connect),
+                   multicast_scouting=settings.multicast_scouting,
+                   gossip_scouting=settings.gossip_scouting, extra=dict(settings.json5),
+                   tls=tls, json5_file=settings.json5_file,
+                   access_control=access_control(run_id, name) if settings.acl else None)
+
+    def json5(self) -> dict:
+        """The ``{json5 path: value}`` pairs inserted into the session's config."""
+        return session_json5(self.mode, self.listen, self.connect, self.multicast_scouting,
+                             self.gossip_scouting, self.tls, self.access_control, self.extra)
 
     def to_zenoh(self) -> zenoh.Config:
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", json.dumps(self.mode))
-        cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
-        cfg.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip_scouting))
-        for path, value in self.extra.items():
+        cfg = zenoh.Config.from_file(self.json5_file) if self.json5_file else zenoh.Config()
+        for path, value in self.json5().items():
             cfg.insert_json5(path, json.dumps(value))
         return cfg
 
@@ -54,7 +77,11 @@ class ZenohTransport(Transport):
 
     def __init__(self, config: ZenohConfig):
         self.config = config
-        self.session = zenoh.open(config.to_zenoh())
+        try:
+            self.session = zenoh.open(config.to_zenoh())
+        except zenoh.ZError as exc:  # name the session: the Rust message often does not
+            raise ConnectionError(f"zenoh {config.mode} session (listen {list(config.listen)}, "
+                                  f"connect {list(config.connect)}): {exc}") from None
         # per key: the publisher and a lock, so that close() never undeclares a publisher
         # while another thread (a liveliness or subscriber callback) is putting on it
         self._publishers: dict[str, tuple[zenoh.Publisher, threading.Lock]] = {}

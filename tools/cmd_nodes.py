@@ -51,17 +51,14 @@ def run_role(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     role = "proxy" if args.role == "netem" else args.role
     ep: EndpointConfig = getattr(cfg.zenoh, role)
-    ep = EndpointConfig(listen=tuple(args.listen) if args.listen else ep.listen,
-                        connect=tuple(args.connect) if args.connect else ep.connect)
+    ep = dataclasses.replace(ep, listen=tuple(args.listen) if args.listen else ep.listen,
+                             connect=tuple(args.connect) if args.connect else ep.connect)
     cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, **{role: ep}))
     run_dir = args.run_dir or Path(cfg.out_dir) / cfg.run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     if not (run_dir / "config.toml").exists():
         (run_dir / "config.toml").write_text(to_toml(cfg))
-    transport = ZenohTransport(ZenohConfig(
-        mode="peer", listen=ep.listen, connect=ep.connect,
-        multicast_scouting=cfg.zenoh.multicast_scouting,
-        gossip_scouting=cfg.zenoh.gossip_scouting))
+    transport = ZenohTransport(ZenohConfig.for_role(cfg.zenoh, role, cfg.run_id))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:

@@ -20,6 +20,7 @@ fill one recording.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -43,9 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--connect-zenoh", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to, e.g. tcp/192.0.2.10:7447 (default: "
                         "the proxy's listen endpoints from the config)")
-    p.add_argument("--zenoh-mode", choices=("client", "peer"), default="client",
-                   help="client (default: the proxy routes the nodes' samples to it); peer "
-                        "only when connecting to a Zenoh router")
+    p.add_argument("--zenoh-mode", choices=("client", "peer"), default=None,
+                   help="client (default: zenoh.viewer.mode; the proxy routes the nodes' "
+                        "samples to it); peer only when connecting to a Zenoh router")
     p.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer on this host "
                    "(the default when no other sink is given)")
     p.add_argument("--spawn-port", type=int, default=9876, help="its port (default 9876)")
@@ -78,9 +79,8 @@ def open_transport(cfg, connect: tuple[str, ...], mode: str, timeout_s: float):
     """A Zenoh session, retried until ``timeout_s`` (the proxy may still be starting)."""
     from common.zenoh_transport import ZenohConfig, ZenohTransport
 
-    zc = ZenohConfig(mode=mode, connect=connect,
-                     multicast_scouting=cfg.zenoh.multicast_scouting,
-                     gossip_scouting=cfg.zenoh.gossip_scouting)
+    zc = ZenohConfig.for_role(cfg.zenoh, "viewer", cfg.run_id, listen=(), connect=connect)
+    zc = dataclasses.replace(zc, mode=mode)  # TLS files of the viewer role, if any
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -103,9 +103,9 @@ def run_viz(args: argparse.Namespace) -> int:
     options = VizOptions(spawn=spawn, connect=tuple(args.connect), save=args.save,
                          serve_port=args.serve, recording_id=args.recording_id,
                          spawn_port=args.spawn_port)
-    connect = tuple(args.connect_zenoh or ()) or tuple(_local(ep)
-                                                       for ep in cfg.zenoh.proxy.listen)
-    mode = args.zenoh_mode
+    connect = tuple(args.connect_zenoh or ()) or cfg.zenoh.viewer.connect or tuple(
+        _local(ep) for ep in cfg.zenoh.proxy.listen)
+    mode = args.zenoh_mode or cfg.zenoh.viewer.mode
     timeout_s = args.timeout if args.timeout is not None else cfg.zenoh.startup_timeout_s
 
     stop = threading.Event()

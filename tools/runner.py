@@ -25,7 +25,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-from common.config import EndpointConfig, RunConfig, ZenohSettings, to_toml
+from common.config import RunConfig, to_toml
 from common.track import Track
 
 WALL_START_S = 3.0
@@ -66,11 +66,10 @@ def prepare_run(cfg: RunConfig) -> tuple[RunConfig, Path]:
     if cfg.clock == "wall" and cfg.wall_origin_unix_us == 0:
         # one timeline for all nodes, starting once they have had time to connect
         changes["wall_origin_unix_us"] = time.time_ns() // 1000 + int(WALL_START_S * 1e6)
-    if cfg.transport == "zenoh" and cfg.zenoh == ZenohSettings():
-        ep = f"tcp/127.0.0.1:{free_port()}"  # loopback only, a fresh port per run
-        changes["zenoh"] = dataclasses.replace(
-            cfg.zenoh, proxy=EndpointConfig(listen=(ep,)),
-            vehicle=EndpointConfig(connect=(ep,)), operator=EndpointConfig(connect=(ep,)))
+    if cfg.transport == "zenoh":
+        cfg.zenoh.check_files()  # every node's TLS files, before any node starts
+        if cfg.zenoh.default_endpoints():  # loopback only, a fresh port per run
+            changes["zenoh"] = cfg.zenoh.on_loopback(free_port())
     cfg = dataclasses.replace(cfg, **changes)
     run_dir = Path(cfg.out_dir).expanduser().resolve() / cfg.run_id
     run_dir.mkdir(parents=True, exist_ok=False)
