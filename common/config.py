@@ -321,8 +321,15 @@ def build(cls, d: dict, prefix: str = ""):
         raise ValueError(f"unknown setting(s){where}: {', '.join(unknown)} "
                          f"(known: {', '.join(sorted(names))})")
     kwargs = {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     for name, value in d.items():
         key = f"{prefix}.{name}" if prefix else name
+        factory = fields[name].default_factory
+        if (isinstance(value, dict) and dataclasses.is_dataclass(hints[name])
+                and factory is not dataclasses.MISSING):
+            # a partial table keeps the rest of the field's default (e.g. [zenoh.vehicle]
+            # mode = "client" keeps the vehicle's default connect endpoint)
+            value = {**to_dict(factory()), **value}
         kwargs[name] = _coerce(hints[name], value, key)
     try:
         return cls(**kwargs)
