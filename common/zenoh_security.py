@@ -156,7 +156,9 @@ def _grants(run_id: str, role: str) -> tuple[list[tuple[tuple[str, ...], list[st
                  (("declare_subscriber",), received),
                  (("declare_liveliness_subscriber", "liveliness_query"), alive)]
         receives = [(("put",), received),
-                    (("liveliness_token",), alive),
+                    # the proxy's token and its relays of the others' (netem.proxy)
+                    (("liveliness_token",), [keys.alive(run_id, PROXY),
+                                             f"{root}/alive/relay/**"]),
                     (("declare_subscriber",), published),  # the proxy's and viewers' interest
                     (("declare_liveliness_subscriber", "liveliness_query"), alive)]
     elif role == "viewer":

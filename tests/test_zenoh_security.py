@@ -78,6 +78,11 @@ def test_proxy_acl_follows_the_key_layout():
         acl, cn, "ingress", "liveliness_token", keys.alive(RUN, node, relay))
     assert tok("vehicle", "vehicle") and tok("operator", "operator")
     assert not tok("vehicle", "operator") and not tok("vehicle", "vehicle", relay=True)
+    relayed = lambda cn, node, relay: allowed(  # noqa: E731
+        acl, cn, "egress", "liveliness_token", keys.alive(RUN, node, relay))
+    assert relayed("vehicle", "operator", True) and relayed("vehicle", "netem", False)
+    assert not relayed("vehicle", "operator", False)  # only the proxy's relay of it
+    assert relayed("viewer", "operator", False)
     # egress: the proxy sends the vehicle up/rx only, the operator down/rx only
     assert allowed(acl, "vehicle", "egress", "put", s("up", "rx", "ref"))
     assert not allowed(acl, "vehicle", "egress", "put", s("up", "tx", "ref"))
