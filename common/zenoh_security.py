@@ -19,9 +19,9 @@ egress: what it sends a remote), by the remote's certificate CN:
   hold a token. Whatever a role may not send is dropped on arrival and never routed on.
 - the vehicle's, operator's and viewer's sessions carry the mirror image with the proxy
   (CN ``netem``) as the only subject: they accept from the proxy only what the proxy may
-  send them (``up/rx/**`` to the vehicle, ``down/rx/**`` to the operator, relayed
-  liveliness), so even a certified viewer that impersonates the proxy's address cannot feed
-  them a reference.
+  send them (``up/rx/**`` to the vehicle, ``down/rx/**`` to the operator, its own token
+  and its relays ``alive/relay/**``), so even a certified viewer that impersonates the
+  proxy's address cannot feed them a reference.
 
 Anything not allowed is denied (``default_permission = "deny"``), other CNs included.
 The ACL authenticates links, not messages: the proxy itself can still forge, delay or drop

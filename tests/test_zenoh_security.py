@@ -134,6 +134,14 @@ def test_session_json5_with_tls_and_acl(tmp_path):
     with pytest.raises(ValueError, match="needs mTLS"):
         session_json5("peer", acl=acl)
     assert "access_control" not in session_json5("peer")
+    # a JSON5 file to start from: ours are inserted over it, the passthrough over both
+    f = tmp_path / "zenoh.json5"
+    f.write_text('{ metadata: { name: "car" }, mode: "router", // ours win\n}')
+    zc = ZenohConfig(json5_file=str(f), extra={"transport/link/tx/lease": 3000})
+    z = zc.to_zenoh()
+    assert json.loads(z.get_json("metadata")) == {"name": "car"}
+    assert json.loads(z.get_json("mode")) == "peer"
+    assert json.loads(z.get_json("transport/link/tx/lease")) == 3000
     assert "transport/link/tls/root_ca_certificate" not in session_json5("peer")
 
 

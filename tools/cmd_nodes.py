@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         add_config_args(p)
         p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                       help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+                       help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 "
+                            "(tls/... with zenoh.tls_dir)")
         p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                        help="Zenoh endpoint to connect to")
         p.add_argument("--run-dir", type=Path, default=None, help="folder for this node's logs")
