@@ -237,6 +237,8 @@ class Track:
     regions: tuple[Region, ...]
     gusts: tuple[Gust, ...] = ()
     cones_xy_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    width_m: np.ndarray | None = None
+    """Road width at each sample, m (centred on the centre line), or None: no road edge."""
     _tree: cKDTree = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -252,6 +254,12 @@ class Track:
                 a.s_end_m != b.s_start_m for a, b in zip(r[:-1], r[1:], strict=True)):
             raise ValueError("regions must be contiguous and cover [s_m[0], s_m[-1]]")
         cones = np.array(self.cones_xy_m, dtype=float).reshape(-1, 2)
+        if self.width_m is not None:
+            width = np.array(self.width_m, dtype=float)
+            if width.shape != arrays[0].shape or not np.all(width > 0):
+                raise ValueError("width_m must be > 0 at every sample of s_m")
+            width.flags.writeable = False
+            object.__setattr__(self, "width_m", width)
         for n, a in (*zip(names, arrays, strict=True), ("cones_xy_m", cones)):
             a.flags.writeable = False
             object.__setattr__(self, n, a)
@@ -366,8 +374,14 @@ class Track:
 
     @classmethod
     def from_file(cls, path: str | Path) -> Track:
-        """Load a TOML track file; raises FileNotFoundError or ValueError (named field)."""
+        """Load a TOML track file, or a surveyed centre line if the name ends in ``.csv``
+        (:mod:`common.track_csv`); raises FileNotFoundError or ValueError (named field)."""
         from common.config import read_toml
+
+        if str(path).lower().endswith(".csv"):
+            from common.track_csv import load_csv_track
+
+            return load_csv_track(path)
 
         d = read_toml(path, "track file")
         try:
@@ -392,6 +406,13 @@ class Track:
         """Smallest radius of curvature, m (inf for a straight track)."""
         k = float(np.max(np.abs(self.curvature_1pm)))
         return math.inf if k == 0 else 1.0 / k
+
+    def width_at(self, s_m):
+        """Road width at s (linear interpolation, clipped to [0, length]), m; None if the
+        track has no width."""
+        if self.width_m is None:
+            return None
+        return _scalar_or_array(np.interp(s_m, self.s_m, self.width_m), s_m)
 
     def pose_at(self, s_m):
         """(x_m, y_m, heading_rad, curvature_1pm) at arc length s, clipped to [0, length].
