@@ -78,6 +78,12 @@ def run(args: argparse.Namespace) -> int:
               f"wall; messages sent {m['sent']}, delivered {m['delivered']}, dropped "
               f"{m['dropped']}, rejected {m['rejected']}; safe stops {summary['safe_stops']}"
               + ("" if summary["completed"] else "  (DID NOT COMPLETE)"))
+        road = summary.get("off_road")
+        if road is not None:
+            print("left the road: " + (f"{road['time_s']:.2f} s beyond an edge, first at "
+                                       f"s = {road['first_s_m']:.1f} m, at most "
+                                       f"{road['max_beyond_edge_m']:.2f} m"
+                                       if road["left_road"] else "never"))
         viz_stats = Path(summary["run_dir"]) / "viz_stats.json"
         if viz is not None and viz_stats.exists():
             from tools.viz import format_cost

@@ -15,7 +15,8 @@ def register(subparsers) -> None:
                               description="Inspect or plot a track (TOML, see TRACK_FORMAT.md).")
     sub = p.add_subparsers(dest="track_command", metavar="SUBCOMMAND")
     sub.required = True
-    track_help = "track TOML file (default: the embedded paper track)"
+    track_help = ("track file: TOML segments or a centre-line CSV (default: the embedded "
+                  "paper track)")
 
     info = sub.add_parser("info", help="length, regions, mu, gusts")
     info.add_argument("--track", metavar="FILE", help=track_help)
@@ -26,6 +27,16 @@ def register(subparsers) -> None:
     plot.add_argument("out", metavar="OUT.png", help="output image file")
     plot.add_argument("--track", metavar="FILE", help=track_help)
     plot.set_defaults(func=cmd_plot)
+
+    export = sub.add_parser("export", help="write the track as a centre-line CSV",
+                            description="Write any track as a centre-line CSV (x_m, y_m, "
+                            "region, mu, crosswind_mps, width_m), loadable with --track.")
+    export.add_argument("out", metavar="OUT.csv", help="output CSV file")
+    export.add_argument("--track", metavar="FILE", help=track_help)
+    export.add_argument("--step-m", type=float, default=1.0,
+                        help="point spacing along the track, m (default 1; region starts and "
+                             "gust centres are points too)")
+    export.set_defaults(func=cmd_export)
 
 
 def _load(args: argparse.Namespace) -> Track:
@@ -48,6 +59,13 @@ def track_summary(track: Track) -> dict:
                    "decay_length_m": g.decay_length_m,
                    "toward_deg": round(math.degrees(g.toward_rad), 4)} for g in track.gusts],
         "cones": len(track.cones_xy_m),
+        "width_m": None if track.width_m is None else {
+            "min": round(float(track.width_m.min()), 4),
+            "max": round(float(track.width_m.max()), 4)},
+        "fit": None if getattr(track, "fit", None) is None else {
+            "points": track.fit.points, "residual_rms_m": round(track.fit.residual_rms_m, 5),
+            "residual_max_m": round(track.fit.residual_max_m, 5),
+            "residual_max_line": track.fit.residual_max_row},
     }
 
 
@@ -66,6 +84,22 @@ def cmd_info(args: argparse.Namespace) -> int:
     for g in track.gusts:
         print(f"gust in {g.region}: s = {g.s_center_m:.2f} m, peak {g.peak_speed_mps * 3.6:.1f} "
               f"km/h, decay {g.decay_length_m:.1f} m, toward {math.degrees(g.toward_rad):.1f}°")
+    if summary["width_m"]:
+        print(f"road width {summary['width_m']['min']:.2f}-{summary['width_m']['max']:.2f} m")
+    fit = getattr(track, "fit", None)
+    if fit is not None:
+        print(f"smoothing fit to {fit.points} surveyed points: residual RMS "
+              f"{fit.residual_rms_m * 100:.2f} cm, max {fit.residual_max_m * 100:.2f} cm "
+              f"(line {fit.residual_max_row}); smallest radius {track.min_radius_m:.2f} m")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from common.track_csv import write_track_csv
+
+    track = _load(args)
+    n = write_track_csv(track, args.out, args.step_m)
+    print(f"wrote {args.out}: {n} points of {track.name} ({track.length_m:.2f} m)")
     return 0
 
 
@@ -96,6 +130,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
         ax.annotate(f"{r.name}\nμ={r.mu:g}", (x, y), xytext=(24 * math.cos(toward),
                     24 * math.sin(toward)), textcoords="offset points", ha="center",
                     va="center", fontsize=10, fontweight="bold", color=colours(i % 10))
+    from common.road import road_edges_xy
+
+    edges = road_edges_xy(track)
+    if edges is not None:
+        for ex, ey in (edges[:2], edges[2:]):
+            ax.plot(ex, ey, color="0.35", lw=0.8)
     if len(track.cones_xy_m):
         ax.plot(*track.cones_xy_m.T, "^", color="darkorange", mec="k", ms=7, label="cones")
     for g in track.gusts:

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.road import road_edges_xy
 from common.track import Track
 
 FIGURES = ("trajectory.png", "timeseries.png", "regions.png")
@@ -267,6 +268,13 @@ def plot_trajectory(runs: list[RunData], labels: list[str], path: Path, colours=
         if t["x_m"].size:
             ax.plot(t["x_m"][-1], t["y_m"][-1], "o", color=colour, ms=5, zorder=3)
         ax_s.plot(t["s_m"], t["dy_m"], color=colour, ls=ls, lw=1.2, label=label)
+    edges = road_edges_xy(track)
+    if edges is not None:  # the road's edges; ΔY beyond ±width/2 is off the road
+        for ex, ey in (edges[:2], edges[2:]):
+            ax.plot(ex, ey, color="0.35", lw=0.8, zorder=1)
+        half = 0.5 * track.width_m
+        ax_s.plot(track.s_m, half, color="0.35", lw=0.8, label="road edge")
+        ax_s.plot(track.s_m, -half, color="0.35", lw=0.8)
     ax.plot(track.x_m[0], track.y_m[0], "k>", ms=7, label="start")
     ax.set_aspect("equal", adjustable="datalim")
     ax.margins(0.08)

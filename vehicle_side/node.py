@@ -37,6 +37,7 @@ from common.config import RunConfig
 from common.messages import ReferencePose, SteerCommand, VehicleState
 from common.metrics import region_table, window_errors
 from common.pose import Pose2
+from common.road import off_road_summary
 from common.runtime import Delivered, Node
 from common.track import Track
 from common.transport import Transport
@@ -465,6 +466,7 @@ class VehicleNode(Node):
             "accel_min_mps2": float(np.min(tr["accel_cmd_mps2"])) if n else math.nan,
             "accel_max_mps2": float(np.max(tr["accel_cmd_mps2"])) if n else math.nan,
             "safe_stops": self.safe_stops,
+            "off_road": off_road_summary(self.track, tr["s_m"], dy, TICK_US / 1e6),
             "vehicle_messages": {"sent": self.down.sent, "processed": self.processed,
                                  "stale": self.stale, "rejected": self.inbox.rejected},
             "events": [list(e) for e in self.events],
