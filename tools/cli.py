@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "tools.cmd_report",
     "tools.cmd_sweep",
     "tools.cmd_experiment",
+    "tools.cmd_export",
 )
 
 

@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "recording")
     v.add_argument("--viz-connect", action="append", default=[], metavar="URL",
                    help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--mcap", type=Path, default=None, metavar="FILE",
+                   help="also record the telemetry and write the run as an MCAP file "
+                        "(srpt export)")
     p.set_defaults(func=run)
 
 
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         from tools.viz import VizOptions
 
         viz = VizOptions(spawn=args.viewer, save=args.rrd, connect=tuple(args.viz_connect))
-    summary = runner.run(cfg, viz=viz)
+    summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None)
     text = json.dumps(summary, indent=2)
     if args.summary:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
@@ -90,4 +93,11 @@ def run(args: argparse.Namespace) -> int:
 
             print(format_cost(json.loads(viz_stats.read_text())))
         print(f"run folder: {summary['run_dir']}")
+    if args.mcap is not None:
+        from tools.cmd_export import print_export
+        from tools.mcap_export import export_mcap
+
+        result = export_mcap(summary["run_dir"], args.mcap)
+        if not args.json:
+            print_export(result, args.mcap)
     return 0 if summary["completed"] else 1

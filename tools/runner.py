@@ -107,13 +107,16 @@ def write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None) -> None:
-    """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too)."""
+def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None,
+                  telemetry_log: bool = False) -> None:
+    """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too;
+    ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`)."""
     from common.runtime import run_node, run_virtual_inprocess
     from common.transport import InMemoryBus
 
     bus = InMemoryBus()
     bridge = None
+    recorder = _telemetry_recorder(cfg, run_dir, bus.transport()) if telemetry_log else None
     track = load_track(cfg)  # immutable: one for all in this process
     if viz is not None:  # subscribed before any node publishes; logs from its own thread
         from tools.viz import start_bridge
@@ -150,6 +153,14 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
         proxy.close()
         if bridge is not None:
             write_json(run_dir / "viz_stats.json", bridge.close())
+        if recorder is not None:
+            recorder.close()
+
+
+def _telemetry_recorder(cfg: RunConfig, run_dir: Path, transport):
+    from tools.telemetry_log import TelemetryRecorder
+
+    return TelemetryRecorder(run_dir, cfg.run_id, transport)
 
 
 def node_command(role: str, run_dir: Path) -> list[str]:
@@ -158,21 +169,29 @@ def node_command(role: str, run_dir: Path) -> list[str]:
 
 
 def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
-                  viz=None) -> None:
+                  viz=None, telemetry_log: bool = False) -> None:
     """The three nodes as separate processes talking over Zenoh on loopback.
 
     ``viz``: also an ``srpt viz`` process (a Zenoh client of the proxy), started before the
-    vehicle and the operator so that it sees their first samples.
+    vehicle and the operator so that it sees their first samples; ``telemetry_log``: a
+    telemetry recorder in this process, a Zenoh client of the proxy too.
     """
     timeout_s = timeout_s or 600.0
     procs: dict[str, subprocess.Popen] = {}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    viz_proc = None
+    viz_proc = recorder = rec_transport = None
     try:
         for role in ("netem", "vehicle", "operator"):
             with open(run_dir / f"{role}.stderr", "w") as err:
                 procs[role] = subprocess.Popen(node_command(role, run_dir), stdout=err,
                                                stderr=subprocess.STDOUT, env=env)
+            if role == "netem" and telemetry_log:
+                from tools.cmd_viz import _local, open_transport
+
+                rec_transport = open_transport(
+                    cfg, tuple(_local(ep) for ep in cfg.zenoh.proxy.listen), "client",
+                    cfg.zenoh.startup_timeout_s)
+                recorder = _telemetry_recorder(cfg, run_dir, rec_transport)
             if role == "netem" and viz is not None:
                 from tools.cmd_viz import start_viz_process
 
@@ -200,6 +219,9 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
             from tools.cmd_viz import stop_viz_process
 
             stop_viz_process(viz_proc)
+        if recorder is not None:
+            recorder.close()
+            rec_transport.close()
 
 
 def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float) -> dict:
@@ -255,7 +277,7 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float) -> dict:
     return summary
 
 
-def run(cfg: RunConfig, plant=None, viz=None, nmpc=None) -> dict:
+def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = False) -> dict:
     """Prepare, execute and summarise one run; returns the summary.
 
     ``plant``, ``nmpc``: objects to reuse in-process (a sweep worker keeps one of each);
@@ -263,7 +285,8 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None) -> dict:
 
     ``viz`` (:class:`tools.viz.VizOptions`): log the run to Rerun alongside (a bridge
     thread in-process, an ``srpt viz`` process over Zenoh); its cost goes to
-    ``viz_stats.json`` in the run folder.
+    ``viz_stats.json`` in the run folder. ``telemetry_log``: record the telemetry side
+    channel to ``telemetry.log`` in the run folder (``srpt run --mcap``).
     """
     cfg, run_dir = prepare_run(cfg)
     if cfg.transport == "zenoh":
@@ -272,7 +295,7 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None) -> dict:
         warm_up(cfg)  # compile once here, not inside the nodes' start-up timeout
     t0 = time.perf_counter()
     if cfg.transport == "inprocess":
-        run_inprocess(cfg, run_dir, plant, viz, nmpc)
+        run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log)
     else:
-        run_processes(cfg, run_dir, viz=viz)
+        run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log)
     return summarize(cfg, run_dir, time.perf_counter() - t0)
