@@ -11,9 +11,12 @@ Built-in presets (:data:`PRESETS`):
 ``paper``  SPEC §1: downlink GEV(ξ = 0.29, μ = 0.200 s, σ = 0.009 s) truncated to
            [0.169, 0.300] s by redrawing; uplink constant 0.060 s.
 
-Bundled example files in ``netem/data/`` are found by their stem as well (``urban5g``,
-``lossy``). Trace paths in a file are relative to that file's folder, or use the
-``${SRPT_SHARED_DATA}`` placeholder (see :mod:`netem.models`), which the bundled files do.
+Bundled example files in ``netem/data/`` are found by their stem as well (``lossy``, and the
+trace presets ``urban5g``, ``w2s5g``, ``rural5g``). Trace paths in a file are relative to that
+file's folder (a user's own file may also use the ``${SRPT_SHARED_DATA}`` placeholder, see
+:mod:`netem.models`, or an absolute path). The bundled trace presets replay the three CICV5G
+traces shipped as package data in ``netem/data/cicv5g/`` (CC BY 4.0; attribution and
+citation in the README there), so they work from a plain ``pip install``.
 
 Example
 -------

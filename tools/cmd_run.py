@@ -24,8 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default=None,
                    help="srpt-actual (default), srpt-ekf or lad")
     p.add_argument("--delay", default=None,
-                   help="link preset (none, paper, urban5g, lossy) or a link TOML file "
-                        "(default paper)")
+                   help="link preset (none, paper, urban5g, w2s5g, rural5g, lossy) or a link "
+                        "TOML file (default paper)")
     p.add_argument("--transport", choices=("zenoh", "inprocess"), default=None,
                    help="zenoh: three processes (default); inprocess: one process")
     p.add_argument("--clock", choices=("virtual", "wall"), default=None,
