@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -70,32 +70,36 @@ class SurveyFit:
 
 @dataclass(frozen=True, eq=False)
 class SurveyedTrack(Track):
-    """A :class:`Track` fitted to surveyed points, with a sampled crosswind profile.
+    """A :class:`Track` fitted to surveyed points, with the file's crosswind profile.
 
-    ``crosswind_mps``: wind speed across the direction of travel at each sample, + blowing
-    towards the left (zero where the file has no such column); ``fit``: the residuals.
+    ``crosswind_s_m``, ``crosswind_mps``: arc length of each surveyed point on the fitted line
+    and the wind speed across the direction of travel there, + blowing towards the left
+    (empty without such a column); :meth:`wind_at` interpolates them linearly (between the
+    points, not between the 0.1 m samples, so a peak at a point is kept). ``fit``: the
+    residuals of the smoothing fit.
     """
 
-    crosswind_mps: np.ndarray | None = None
+    crosswind_s_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    crosswind_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
     fit: SurveyFit | None = None
 
     def __post_init__(self):
         super().__post_init__()
-        w = np.zeros_like(self.s_m) if self.crosswind_mps is None else np.array(
-            self.crosswind_mps, dtype=float)
-        if w.shape != self.s_m.shape:
-            raise ValueError("crosswind_mps must have the shape of s_m")
-        w.flags.writeable = False
-        object.__setattr__(self, "crosswind_mps", w)
+        s, w = (np.array(a, dtype=float) for a in (self.crosswind_s_m, self.crosswind_mps))
+        if s.shape != w.shape or s.ndim != 1 or np.any(np.diff(s) <= 0):
+            raise ValueError("crosswind_s_m must increase strictly, crosswind_mps match it")
+        for name, a in (("crosswind_s_m", s), ("crosswind_mps", w)):
+            a.flags.writeable = False
+            object.__setattr__(self, name, a)
         object.__setattr__(self, "_has_wind", bool(np.any(w != 0)))
 
     def wind_at(self, s_m):
         """Global-frame wind (wx_mps, wy_mps) at s: the crosswind profile along the left
-        normal, plus any gusts (none from a CSV file)."""
+        normal of the centre line, plus any gusts (none from a CSV file)."""
         gx, gy = super().wind_at(s_m)
         if not self._has_wind:
             return gx, gy
-        w = np.interp(s_m, self.s_m, self.crosswind_mps)
+        w = np.interp(s_m, self.crosswind_s_m, self.crosswind_mps)
         h = np.interp(s_m, self.s_m, self.heading_rad)
         wx, wy = gx - w * np.sin(h), gy + w * np.cos(h)
         if np.ndim(s_m) == 0:
@@ -343,9 +347,11 @@ def _load(path: Path, name: str) -> SurveyedTrack:
     def along(v):
         return None if v is None else np.interp(s, s_pts, v)
 
+    wind = opt.get("crosswind_mps")
     track = SurveyedTrack(name, s, xs, ys, heading, curvature, regions,
                           width_m=along(opt.get("width_m")),
-                          crosswind_mps=along(opt.get("crosswind_mps")))
+                          crosswind_s_m=s_pts if wind is not None else np.zeros(0),
+                          crosswind_mps=wind if wind is not None else np.zeros(0))
     _, dy, _ = track.project_many(x, y)
     worst = int(np.argmax(np.abs(dy)))
     fit = SurveyFit(len(x), float(np.sqrt(np.mean(dy * dy))), float(abs(dy[worst])),
