@@ -116,17 +116,17 @@ def _lap(track_file, tmp_path, extra=()):
 
 @pytest.mark.slow
 def test_lap_on_the_noisy_survey_matches_the_lap_on_the_clean_course(files, tmp_path):
-    """SRPT (actual states, the paper's delay): region-wise max |ΔY| within 4 cm and RMS ΔY
-    within 1.5 cm of the lap on the TOML course (ΔY measured from each run's own centre
-    line)."""
+    """SRPT (actual states, the paper's delay): region-wise max |ΔY| within 3 cm and RMS ΔY
+    within 1 cm of the lap on the TOML course (ΔY measured from each run's own centre
+    line; measured: ≤ 1.0 cm and ≤ 0.45 cm)."""
     _, noisy = files
     ref, lap = _lap(None, tmp_path), _lap(noisy, tmp_path)
     assert ref["completed"] and lap["completed"]
     for name, r in ref["regions"].items():
         got = lap["regions"][name]
-        assert abs(got["dy_max_m"] - r["dy_max_m"]) < 0.04, (name, got, r)
-        assert abs(got["dy_rms_m"] - r["dy_rms_m"]) < 0.015, (name, got, r)
-    assert abs(lap["dy_max_m"] - ref["dy_max_m"]) < 0.04
+        assert abs(got["dy_max_m"] - r["dy_max_m"]) < 0.03, (name, got, r)
+        assert abs(got["dy_rms_m"] - r["dy_rms_m"]) < 0.01, (name, got, r)
+    assert abs(lap["dy_max_m"] - ref["dy_max_m"]) < 0.03
     assert lap["off_road"] is None  # no width column
 
 
@@ -308,13 +308,34 @@ def test_the_shipped_example_is_the_documented_course():
     assert 16.0 < track.min_radius_m < 20.5  # R = 20 m, entered without a clothoid
 
 
+def _traj(run_dir):
+    import csv
+
+    with open(Path(run_dir) / "vehicle_traj.csv") as f:
+        rows = list(csv.DictReader(f))
+    return (np.array([float(r[k]) for r in rows]) for k in ("s_m", "dy_m"))
+
+
 @pytest.mark.slow
-def test_a_lap_on_the_example_course(tmp_path):
+def test_laps_on_the_example_course_and_leaving_the_road(tmp_path):
+    """SRPT stays on the example course's 3-3.5 m road; the look-ahead driver under the
+    paper's delay on the same course narrowed to 0.6 m leaves it in the wet corner. The
+    summary's ``off_road`` is recomputed from the trajectory file; the report draws it."""
     s = _lap(EXAMPLE, tmp_path)
-    assert s["completed"] and set(s["regions"]) == {"approach", "lane_change", "crosswind",
-                                                    "wet_corner", "exit"}
-    assert s["off_road"] == {"left_road": False, "time_s": 0.0, "first_s_m": None,
-                             "max_beyond_edge_m": pytest.approx(s["dy_max_m"] - 1.75, abs=0.5)}
-    narrow = _lap(EXAMPLE, tmp_path, ["operator.k1_radpm=0.213"] + ["mode=lad"])
-    assert narrow["off_road"]["max_beyond_edge_m"] == pytest.approx(
-        narrow["dy_max_m"] - 1.75, abs=0.6)
+    assert s["completed"] and list(s["regions"]) == ["approach", "lane_change", "crosswind",
+                                                     "wet_corner", "exit"]
+    track = load_csv_track(EXAMPLE)
+    assert s["off_road"] == off_road_summary(track, *_traj(s["run_dir"]), 0.01)
+    assert not s["off_road"]["left_road"] and s["off_road"]["max_beyond_edge_m"] < -1.0
+    narrow = tmp_path / "narrow.csv"
+    narrow.write_text(EXAMPLE.read_text().replace(",3.5,", ",0.6,").replace(",3,", ",0.6,"))
+    lad = _lap(narrow, tmp_path, ["mode=lad"])
+    road = lad["off_road"]
+    assert road == off_road_summary(load_csv_track(narrow), *_traj(lad["run_dir"]), 0.01)
+    assert road["left_road"] and road["time_s"] > 0.1 and road["max_beyond_edge_m"] > 0.05
+    corner = next(r for r in track.regions if r.name == "wet_corner")
+    assert corner.s_start_m - 1.0 < road["first_s_m"] < corner.s_end_m
+    from tools.report import write_report
+
+    figures = write_report([lad["run_dir"]], tmp_path / "report")
+    assert all(Path(p).stat().st_size > 5000 for p in figures.values() if str(p).endswith(".png"))
