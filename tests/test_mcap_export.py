@@ -159,3 +159,17 @@ def test_cli_export_and_run_mcap(recorded, tmp_path, capsys):
     msgs, _, _ = read_back(out2)
     assert len(msgs["/vehicle/nmpc_path"]) > 10 and s["completed"]
 
+
+
+@pytest.mark.slow
+def test_run_mcap_over_zenoh_records_the_nmpc_path(tmp_path, capsys):
+    """Three processes on loopback: the recorder is a Zenoh client of the proxy."""
+    out = tmp_path / "z.mcap"
+    rc = main(["run", "--out-dir", str(tmp_path), "--set", "vehicle.s_end_m=20", "--mcap",
+               str(out), "--json"])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)
+    msgs, _, _ = read_back(out)
+    nmpc = [p for *_, p in read_log(f"{s['run_dir']}/telemetry.log")
+            if decode(p).channel == "nmpc"]
+    assert s["transport"] == "zenoh" and len(msgs["/vehicle/nmpc_path"]) == len(nmpc) > 20
