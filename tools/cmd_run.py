@@ -24,8 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default=None,
                    help="srpt-actual (default), srpt-ekf or lad")
     p.add_argument("--delay", default=None,
-                   help="link preset (none, paper, urban5g, lossy) or a link TOML file "
-                        "(default paper)")
+                   help="link preset (none, paper, urban5g, w2s5g, rural5g, lossy) or a link "
+                        "TOML file (default paper)")
     p.add_argument("--transport", choices=("zenoh", "inprocess"), default=None,
                    help="zenoh: three processes (default); inprocess: one process")
     p.add_argument("--clock", choices=("virtual", "wall"), default=None,
@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "recording")
     v.add_argument("--viz-connect", action="append", default=[], metavar="URL",
                    help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--mcap", type=Path, default=None, metavar="FILE",
+                   help="also record the telemetry and write the run as an MCAP file "
+                        "(srpt export)")
     p.set_defaults(func=run)
 
 
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         from tools.viz import VizOptions
 
         viz = VizOptions(spawn=args.viewer, save=args.rrd, connect=tuple(args.viz_connect))
-    summary = runner.run(cfg, viz=viz)
+    summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None)
     text = json.dumps(summary, indent=2)
     if args.summary:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
@@ -78,10 +81,23 @@ def run(args: argparse.Namespace) -> int:
               f"wall; messages sent {m['sent']}, delivered {m['delivered']}, dropped "
               f"{m['dropped']}, rejected {m['rejected']}; safe stops {summary['safe_stops']}"
               + ("" if summary["completed"] else "  (DID NOT COMPLETE)"))
+        road = summary.get("off_road")
+        if road is not None:
+            print("left the road: " + (f"{road['time_s']:.2f} s beyond an edge, first at "
+                                       f"s = {road['first_s_m']:.1f} m, at most "
+                                       f"{road['max_beyond_edge_m']:.2f} m"
+                                       if road["left_road"] else "never"))
         viz_stats = Path(summary["run_dir"]) / "viz_stats.json"
         if viz is not None and viz_stats.exists():
             from tools.viz import format_cost
 
             print(format_cost(json.loads(viz_stats.read_text())))
         print(f"run folder: {summary['run_dir']}")
+    if args.mcap is not None:
+        from tools.cmd_export import print_export
+        from tools.mcap_export import export_mcap
+
+        result = export_mcap(summary["run_dir"], args.mcap)
+        if not args.json:
+            print_export(result, args.mcap)
     return 0 if summary["completed"] else 1

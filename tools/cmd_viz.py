@@ -20,7 +20,6 @@ fill one recording.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import resource
@@ -31,6 +30,7 @@ import time
 from pathlib import Path
 
 from tools.cli_common import add_config_args
+from tools.viz_process import connectable, open_viewer_transport
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -67,27 +67,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_viz)
 
 
-def _local(ep: str) -> str:
-    """A listen endpoint as something to connect to (0.0.0.0 / [::] → loopback)."""
-    return ep.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
-
-
-def open_transport(cfg, connect: tuple[str, ...], mode: str, timeout_s: float):
-    """A Zenoh session, retried until ``timeout_s`` (the proxy may still be starting)."""
-    from common.zenoh_transport import ZenohConfig, ZenohTransport
-
-    zc = ZenohConfig.for_role(cfg.zenoh, "viewer", cfg.run_id, listen=(), connect=connect)
-    zc = dataclasses.replace(zc, mode=mode)  # TLS files of the viewer role, if any
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            return ZenohTransport(zc)
-        except Exception as exc:  # zenoh.ZError: nothing listens there (yet)
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"viz: cannot reach {list(connect)}: {exc}") from None
-            time.sleep(0.1)
-
-
 def run_viz(args: argparse.Namespace) -> int:
     from common.config import load_config
     from tools import runner
@@ -101,7 +80,7 @@ def run_viz(args: argparse.Namespace) -> int:
                          serve_port=args.serve, recording_id=args.recording_id,
                          spawn_port=args.spawn_port)
     connect = tuple(args.connect_zenoh or ()) or cfg.zenoh.viewer.connect or tuple(
-        _local(ep) for ep in cfg.zenoh.proxy.listen)
+        connectable(ep) for ep in cfg.zenoh.proxy.listen)
     mode = args.zenoh_mode or cfg.zenoh.viewer.mode
     timeout_s = args.timeout if args.timeout is not None else cfg.zenoh.startup_timeout_s
 
@@ -109,7 +88,7 @@ def run_viz(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     rec = open_recording(cfg.run_id, options, runner.load_track(cfg))
     try:
-        transport = open_transport(cfg, connect, mode, timeout_s)
+        transport = open_viewer_transport(cfg, connect, mode, timeout_s)
     except TimeoutError as exc:
         rec.disconnect()
         print(exc, file=sys.stderr)

@@ -7,6 +7,7 @@ first samples.
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import subprocess
 import sys
@@ -54,3 +55,25 @@ def stop_viz_process(proc: subprocess.Popen, grace_s: float = 15.0) -> None:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def connectable(ep: str) -> str:
+    """A listen endpoint as something to connect to (0.0.0.0 / [::] → loopback)."""
+    return ep.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+
+
+def open_viewer_transport(cfg, connect: tuple[str, ...], mode: str, timeout_s: float):
+    """A Zenoh session of the viewer role, retried until ``timeout_s`` (the proxy may still
+    be starting)."""
+    from common.zenoh_transport import ZenohConfig, ZenohTransport
+
+    zc = ZenohConfig.for_role(cfg.zenoh, "viewer", cfg.run_id, listen=(), connect=connect)
+    zc = dataclasses.replace(zc, mode=mode)  # TLS files of the viewer role, if any
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return ZenohTransport(zc)
+        except Exception as exc:  # zenoh.ZError: nothing listens there (yet)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"viz: cannot reach {list(connect)}: {exc}") from None
+            time.sleep(0.1)

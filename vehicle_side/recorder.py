@@ -20,6 +20,7 @@ import numpy as np
 
 from common.config import RunConfig
 from common.metrics import ekf_summary, lap_summary, nmpc_summary
+from common.road import off_road_summary
 from common.track import Track
 from vehicle_side.ekf import X as EX
 from vehicle_side.nmpc import NmpcResult
@@ -129,6 +130,7 @@ class VehicleRecorder:
             if ekf is not None:
                 ekf.update(resets=self.ekf_resets, noise_set=cfg.noise_set)
         return {**lap_summary(track, tr),
+                "off_road": off_road_summary(track, tr["s_m"], tr["dy_m"], TICK_US / 1e6),
                 "nmpc": nmpc_summary(self.nmpc_times, NMPC_PERIOD_US / 1e3,
                                      self.nmpc_fallbacks, self.nmpc_stops, self.bad_refs),
                 "ekf": ekf, "compute_s": dict(self.compute_s, nmpc=float(np.sum(self.nmpc_times)))}
