@@ -1,8 +1,8 @@
 """The operator node: decides at 30 Hz on the delayed downlink what to send up.
 
 Mode ``lad`` (conventional teleoperation, SPEC §8): the look-ahead driver steers on the
-delayed *actual* pose — the simulation oracle standing for the operator's video — and
-sends a steer angle with the speed to hold, V_Ref.
+delayed *actual* pose and direction of motion — the simulation oracle standing for the
+operator's video — and sends a steer angle with the speed to hold, V_Ref.
 
 SRPT modes (SPEC §7): the human model finds C on the centre line closest to the delayed
 actual pose C′ (the oracle again), D at L_ind ahead, and sends the reference pose — global
@@ -100,9 +100,11 @@ class OperatorNode(Node):
         self.decisions += 1
 
     def _send_steer(self, t_us: int, st: VehicleState) -> None:
+        # the direction of motion the driver sees: in lad the vehicle runs no EKF and its
+        # est_* fields are its actual state (the oracle's sideslip)
         steer, proj = lookahead_steer(self.track, st.oracle_x_m, st.oracle_y_m,
-                                      st.oracle_yaw_rad, st.oracle_speed_mps, self.driver,
-                                      self._hint)
+                                      st.oracle_yaw_rad, st.oracle_speed_mps, st.est_beta_rad,
+                                      self.driver, self._hint)
         self._hint = proj.index
         self.up.send(SteerCommand(sender=self.name, seq=self.up.next_seq(), t_send_us=t_us,
                                   steer_rad=steer, speed_mps=self.v_ref, basis_seq=st.seq,

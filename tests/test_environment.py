@@ -39,13 +39,17 @@ def test_environment_wind_is_the_tracks():
 def test_lookahead_driver_steers_towards_the_line():
     params = LookaheadParams()
     # On the first straight (heading +x), 0.5 m left of the line, heading straight:
-    steer, proj = lookahead_steer(TRACK, 2.0, 0.5, 0.0, 6.0, params)
+    steer, proj = lookahead_steer(TRACK, 2.0, 0.5, 0.0, 6.0, 0.0, params)
     assert proj.dy_m == pytest.approx(0.5, abs=1e-6)
     assert steer == pytest.approx(-0.213 * 0.5)  # eq. lookaheadDriverModel1: steer right
     # The look-ahead point is k2·V ahead: heading 0.1 rad to the right gives ΔY = −5.4 sin 0.1
-    steer, proj = lookahead_steer(TRACK, 2.0, 0.0, -0.1, 6.0, params)
+    steer, proj = lookahead_steer(TRACK, 2.0, 0.0, -0.1, 6.0, 0.0, params)
     assert proj.dy_m == pytest.approx(-0.9 * 6.0 * math.sin(0.1), abs=1e-6)
     assert steer > 0
+    # ... along the velocity ψ + β (issue 14): heading 0.1 rad left, sliding 0.1 rad right
+    # of it, the car moves straight along the line and the driver does not steer
+    steer, proj = lookahead_steer(TRACK, 2.0, 0.0, 0.1, 6.0, -0.1, params)
+    assert proj.dy_m == pytest.approx(0.0, abs=1e-6) and steer == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(ValueError, match="k1_radpm"):
         LookaheadParams(k1_radpm=0.0)
 

@@ -306,6 +306,7 @@ class VehicleNode(Node):
         x = self._xl
         if self.safe_stop:
             steer, la = lookahead_steer(self.track, x[_SX], x[_SY], x[_SYAW], x[_SU],
+                                        math.atan2(x[_SV], max(abs(x[_SU]), 0.01)),
                                         self.lane_keeper, self._lk_hint)
             self._lk_hint = la.index
             accel = max(-self.vc.safe_stop_decel_mps2, min(0.0, -self.hold.gain_1ps * x[_SU]))
