@@ -89,26 +89,28 @@ def test_corner_curvature(name, radius, angle):
 
 def test_double_lane_change_offsets_exact():
     c0 = region("C").s_start_m
-    x, y, h, k = TRACK.pose_at(np.array([c0, c0 + 15, c0 + 45, c0 + 70, c0 + 95, c0 + 125]))
+    # sections 15 / 14.75 / 25 / 14.75 / 55.5 m (issue 14: short enough to bind the rate limit)
+    x, y, h, k = TRACK.pose_at(np.array([c0, c0 + 15, c0 + 29.75, c0 + 54.75, c0 + 69.5,
+                                         c0 + 125]))
     np.testing.assert_allclose(h, 0.0, atol=1e-12)  # C runs along +x
     np.testing.assert_allclose(k, 0.0, atol=1e-12)  # κ = 0 at lane-change ends
     assert y[2] - y[1] == pytest.approx(3.5, abs=1e-9)
     assert y[3] - y[2] == pytest.approx(0.0, abs=1e-12)
     assert y[4] - y[3] == pytest.approx(-3.5, abs=1e-9)
     assert y[5] == pytest.approx(y[0], abs=1e-9)
-    # κ = K sin(2πs/L), K close to the small-angle value 2π·offset/L².
-    k_peak = np.max(TRACK.curvature_1pm[(TRACK.s_m > c0 + 15) & (TRACK.s_m < c0 + 45)])
-    assert k_peak == pytest.approx(2 * math.pi * 3.5 / 30**2, rel=0.01)
+    # κ = K sin(2πs/L), K 2.5 % above the small-angle value 2π·offset/L² (peak heading 28°)
+    k_peak = np.max(TRACK.curvature_1pm[(TRACK.s_m > c0 + 15) & (TRACK.s_m < c0 + 29.75)])
+    assert k_peak == pytest.approx(2 * math.pi * 3.5 / 14.75**2, rel=0.03)
 
 
 def test_slalom_cones():
     cones = TRACK.cones_xy_m
-    assert cones.shape == (6, 2)
+    assert cones.shape == (7, 2)
     gaps = np.hypot(*np.diff(cones, axis=0).T)
-    np.testing.assert_allclose(gaps, 18.0, atol=2e-3)  # SPEC §3: 18 m cone spacing
+    np.testing.assert_allclose(gaps, 13.580, atol=2e-3)  # weaves of 14.25 m arc length
     s, dy, _ = TRACK.project_many(cones[:, 0], cones[:, 1])
     np.testing.assert_allclose(np.abs(dy), 1.75, atol=1e-3)
-    assert np.all(np.sign(dy) == [1, -1, 1, -1, 1, -1])
+    assert np.all(np.sign(dy) == [1, -1, 1, -1, 1, -1, 1])
     assert np.all(TRACK.region_index(s) == 7)
 
 
