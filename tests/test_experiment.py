@@ -234,6 +234,8 @@ def test_cli_experiment_paper_reports_what_the_sweep_ran(runs, tmp_path, monkeyp
 
     def fake_run_sweep(spec, out_dir, **kw):
         calls.append((spec, Path(out_dir), kw))
+        if spec == "k1-tuning":  # no k1 runs here: the report leaves out Fig. 10b
+            return []
         rows = [{"point_id": f"p{i}", "status": "ok", "error": None, "run_dir": s["run_dir"],
                  "mode": s["mode"], "delay": s["delay"]} for i, s in enumerate(runs)]
         rows.append({"point_id": "p9", "status": "failed", "error": "RuntimeError: boom",
@@ -245,9 +247,8 @@ def test_cli_experiment_paper_reports_what_the_sweep_ran(runs, tmp_path, monkeyp
     out = tmp_path / "exp"
     rc = cli.main(["experiment", "paper", "--out", str(out), "--workers", "2"])
     assert rc == 1
-    assert calls == [("paper-grid", out / "sweep", {"workers": 2, "scheduler": None,
-                                                    "transport": "inprocess",
-                                                    "progress": True})]
+    kw = {"workers": 2, "scheduler": None, "transport": "inprocess", "progress": True}
+    assert calls == [("paper-grid", out / "sweep", kw), ("k1-tuning", out / "k1-tuning", kw)]
     text = capsys.readouterr().out
     assert "3 runs ok, 1 failed" in text and "srpt-ekf n4, none (p9): RuntimeError: boom" in text
     md = (out / "results.md").read_text()

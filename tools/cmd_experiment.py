@@ -80,14 +80,20 @@ def run_experiment(args: argparse.Namespace) -> int:
         rows = run_sweep("paper-grid", args.out / "sweep", workers=args.workers,
                          scheduler=args.scheduler, transport=args.transport,
                          progress=not args.no_progress)
+        # the k1 tuning of the look-ahead driver (SPEC §8, paper Fig. 10b; issue 14)
+        k1_rows = run_sweep("k1-tuning", args.out / "k1-tuning", workers=args.workers,
+                            scheduler=args.scheduler, transport=args.transport,
+                            progress=not args.no_progress)
     except KeyboardInterrupt:
-        print(f"srpt experiment: interrupted; finished runs are kept in {args.out / 'sweep'}; "
+        print(f"srpt experiment: interrupted; finished runs are kept in {args.out}; "
               f"rerun the same command to continue")
         return 130
     wall_s = time.perf_counter() - t0
     ok = [r["run_dir"] for r in rows if r["status"] == "ok"]
     failed = [(_case_label(r), r.get("error") or "failed") for r in rows if r["status"] != "ok"]
-    paths = write_experiment_report(ok, args.out, failed)
+    failed += [(f"k1-tuning ({r['point_id']})", r.get("error") or "failed") for r in k1_rows
+               if r["status"] != "ok"]
+    paths = write_experiment_report(ok, args.out, failed, k1_sweep=args.out / "k1-tuning")
     info = {"experiment": args.which, "wall_time_s": wall_s, "points": len(rows),
             "ok": len(ok), "failed": len(failed), "transport": args.transport,
             "workers": (None if args.scheduler else

@@ -231,7 +231,7 @@ def observations(rows: list[dict], regions: list[str]) -> list[str]:
 
 def markdown(rows: list[dict], regions: list[str], highlight: list[str],
              missing: list[tuple[str, str]], absent: list[ExperimentCase],
-             figures: list[str]) -> str:
+             figures: list[str], more_figures: dict[str, str] | None = None) -> str:
     """``results.md``: the table split by topic (one row per run in each), the numbers
     behind Observations I–III, what is missing, the figures."""
     def cells(row, keys, digits=3):
@@ -282,7 +282,8 @@ def markdown(rows: list[dict], regions: list[str], highlight: list[str],
         parts.append("")
     parts += ["## Figures", ""]
     for f in figures:
-        parts += [f"- `{f}`: {EXPERIMENT_FIGURES[f]}", "", f"![{Path(f).stem}]({f})", ""]
+        what = {**EXPERIMENT_FIGURES, **(more_figures or {})}[f]
+        parts += [f"- `{f}`: {what}", "", f"![{Path(f).stem}]({f})", ""]
     return "\n".join(parts)
 
 
@@ -407,7 +408,7 @@ def load_runs(run_dirs) -> tuple[list, list[tuple[str, str]]]:
     return sorted(runs, key=_order), missing
 
 
-def write_experiment_report(run_dirs, out_dir, failed=()) -> dict[str, Path]:
+def write_experiment_report(run_dirs, out_dir, failed=(), k1_sweep=None) -> dict[str, Path]:
     """``results.csv``, ``results.md`` and the figures of the paper's experiment in
     ``out_dir``, from the run folders ``run_dirs`` alone; returns name → path.
 
@@ -415,8 +416,11 @@ def write_experiment_report(run_dirs, out_dir, failed=()) -> dict[str, Path]:
     runs, with ``failed`` = (point, error) of the points that failed (listed in
     ``results.md``). A folder that cannot be read (missing, no trajectory) is listed there
     with the reason; one without ``summary.json`` (killed) is reported from its trajectory
-    and marked. ValueError when no folder can be read.
+    and marked. ValueError when no folder can be read. ``k1_sweep``: the folder of a
+    ``k1-tuning`` sweep, for Fig. 10b (:mod:`tools.paper_figures`).
     """
+    from tools.paper_figures import PAPER_FIGURES, claims_markdown, write_paper_figures
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -436,10 +440,12 @@ def write_experiment_report(run_dirs, out_dir, failed=()) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = write_figures(runs, labels, out)
+    paths.update(write_paper_figures(runs, out, k1_sweep))  # issue 14: Figs. 8, 10b, 11, 12
     paths["results.csv"] = out / "results.csv"
     write_csv(rows, paths["results.csv"])
     paths["results.md"] = out / "results.md"
     paths["results.md"].write_text(markdown(
         rows, regions, _highlight(runs[0].track), missing, absent,
-        [p.name for p in paths.values() if p.suffix == ".png"]))
+        [p.name for p in paths.values() if p.suffix == ".png"], PAPER_FIGURES)
+        + "\n" + claims_markdown(rows, k1_sweep))
     return paths
