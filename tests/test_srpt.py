@@ -143,24 +143,62 @@ def test_lap_limits_hold(srpt_lap):
     assert s["speed_max_mps"] == np.max(traj["speed_mps"])
 
 
+@pytest.fixture(scope="module")
+def lad_laps(out_dir, plant):
+    """The look-ahead driver, whole lap, paper delay, k₁ = 0.213, seeds 1–3."""
+    return {seed: lap(out_dir, plant, mode="lad", seed=seed) for seed in (1, 2, 3)}
+
+
 @pytest.mark.slow
-def test_srpt_keeps_the_double_lane_change_where_lad_leaves_it(srpt_lap, out_dir, plant):
-    """Observation II: with delay, the look-ahead driver oscillates out of C; SRPT does not."""
-    lad, _ = lap(out_dir, plant, mode="lad")
-    # measured: lad leaves the road in C (|ΔY| = 8.03 m at the 8 m off-course limit)
-    assert lad["off_course"] or lad["regions"]["C"]["dy_max_m"] > 5.0
-    assert lad["regions"]["B"]["dy_max_m"] < 1.0  # it was on the road before C (0.78 m)
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_lad_completes_the_delayed_lap_oscillating_where_srpt_does_not(srpt_lap, lad_laps,
+                                                                        track, seed):
+    """Observation II and Fig. 11 (issue 14): with the paper's delay and k₁ = 0.213 the
+    look-ahead driver completes the lap with big oscillations in C and H, where it holds
+    V_Ref against the steer-rate limit; SRPT's max |ΔY| there is at most half the driver's.
+
+    Measured (seeds 1, 2, 3): driver max |ΔY| in C 0.403 / 0.384 / 0.422 m, in H
+    0.611 / 0.861 / 0.583 m; srpt-actual (seed 1) 0.188 m in C, 0.247 m in H (ratios
+    2.04–3.5); the driver's steer rate at its limit 67–74 % of the time in H (SRPT 56 %).
+    """
+    lad, traj = lad_laps[seed]
     s, _ = srpt_lap
-    assert s["regions"]["C"]["dy_max_m"] < 0.3  # measured 0.106 m
+    assert lad["completed"] and set(lad["regions"]) == set("ABCDEFGH")
+    for name in ("C", "H"):
+        assert lad["regions"][name]["dy_max_m"] >= 2.0 * s["regions"][name]["dy_max_m"], name
+    h = region_mask(track, traj, "H")
+    assert np.mean(np.abs(traj["steer_rate_radps"][h]) > STEER_RATE_MAX - 1e-3) > 0.5
+    assert lad["regions"]["B"]["dy_max_m"] < 0.3  # before C the driver tracks (0.19–0.22 m)
+
+
+@pytest.mark.slow
+def test_srpt_is_slightly_worse_than_lad_in_g_with_delay(srpt_lap, lad_laps):
+    """Observation III, first half, under delay: in G (μ = 0.33, which the NMPC's μ = 1
+    model does not know) SRPT's max |ΔY| exceeds the driver's. Measured: srpt-actual
+    0.230 m, the driver 0.142–0.145 m (seeds 1–3)."""
+    s, _ = srpt_lap
+    for lad, _ in lad_laps.values():
+        assert s["regions"]["G"]["dy_max_m"] > lad["regions"]["G"]["dy_max_m"]
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "Observation III without delay: our driver without delay cuts the U-turn G more than "
+    "with delay (max |dY| 0.272 m against 0.144 m; the delay's lag offsets its corner "
+    "cutting), so there SRPT (0.230 m) is better than the driver, not slightly worse"))
+def test_srpt_is_slightly_worse_than_lad_in_g_without_delay(out_dir, plant):
+    prompt, _ = lap(out_dir, plant, delay="none")
+    lad, _ = lap(out_dir, plant, mode="lad", delay="none")
+    assert prompt["regions"]["G"]["dy_max_m"] > lad["regions"]["G"]["dy_max_m"]
 
 
 @pytest.mark.slow
 def test_delay_hardly_changes_srpt(srpt_lap, out_dir, plant):
     """Observation III, second half: SRPT with delay ≈ SRPT without, in every region.
 
-    Measured |Δ max|ΔY|| ≤ 0.0102 m and |Δ RMS ΔY| ≤ 0.0029 m (both in D; 0.0093 and
-    0.0100 m in G with the unblocked NMPC); tolerance 0.05 m, 5× that and half the
-    paper-level 0.1 m.
+    Measured |Δ max|ΔY|| ≤ 0.021 m and |Δ RMS ΔY| ≤ 0.009 m (both in the slalom H, where
+    the NMPC slows down; 0.0102 and 0.0029 m in D on the former track); tolerance 0.05 m,
+    the issue-14 bound.
     """
     delayed, _ = srpt_lap
     prompt, _ = lap(out_dir, plant, delay="none")
@@ -272,17 +310,16 @@ def test_lap_speed_modulation(srpt_lap, track):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "no clear speed modulation in the slalom H: the track's slalom (18 m cones, 3.5 m) "
-    "needs only ~21 °/s at V_Ref and the NMPC follows it at ≥ 0.98 V_Ref; the whole-H "
-    "minimum comes from the last ~8 m, where the human model's reference is frozen at the "
-    "track end"))
 def test_lap_slows_down_in_the_slalom(srpt_lap, track):
-    """SPEC §6 / paper Fig. 13: speed modulation in H, on the slalom itself (the last 10 m
-    are left out: there the reference stops at the end of the track and the car brakes)."""
+    """SPEC §6 / paper Fig. 13: speed modulation "especially in region H", on the slalom
+    itself (the last 10 m are left out: there the reference stops at the end of the track
+    and the car brakes). The slalom's 14.25 m weaves need 45 °/s at V_Ref (issue 14).
+    Measured: min speed 0.894 V_Ref, the steer rate at its limit 56 % of the time; the
+    issue's bound 0.9 V_Ref."""
     _, traj = srpt_lap
     h = region_mask(track, traj, "H") & (traj["s_m"] < track.length_m - 10.0)
-    assert np.min(traj["speed_mps"][h]) < 0.95 * V_REF
+    assert np.min(traj["speed_mps"][h]) <= 0.9 * V_REF
+    assert np.mean(np.abs(traj["steer_rate_radps"][h]) > STEER_RATE_MAX - 1e-3) > 0.3
 
 
 # --- 4. global and relative reference poses ------------------------------------------------
