@@ -419,9 +419,9 @@ def write_experiment_report(run_dirs, out_dir, failed=(), k1_sweep=None) -> dict
     and marked. ValueError when no folder can be read. ``k1_sweep``: the folder of a
     ``k1-tuning`` sweep, for Fig. 10b (:mod:`tools.paper_figures`).
     """
-    from tools.paper_figures import PAPER_FIGURES, claims_markdown, write_paper_figures
-
     import matplotlib
+
+    from tools.paper_figures import PAPER_FIGURES, claims_markdown, write_paper_figures
 
     matplotlib.use("Agg")
     runs, missing = load_runs(run_dirs)

@@ -301,7 +301,8 @@ def claims_markdown(rows: list[dict], k1_sweep: str | Path | None = None) -> str
            "| claim (paper) | ours | verdict |", "|---|---|---|"]
 
     def add(claim, ours, ok):
-        out.append(f"| {claim} | {ours} | {'holds' if ok else ('no data' if ok is None else 'does not hold')} |")
+        verdict = "holds" if ok else "no data" if ok is None else "does not hold"
+        out.append(f"| {claim} | {ours} | {verdict} |")
 
     srpt = [r for r in rows if r["mode"] in ("srpt-actual", "srpt-ekf")]
     regions = [k[:-len("_dy_max_m")] for k in rows[0] if k.endswith("_dy_max_m")] if rows else []
