@@ -333,7 +333,7 @@ def claims_markdown(rows: list[dict], k1_sweep: str | Path | None = None) -> str
             lv, sv = _vals(sel_lad, "G_dy_max_m"), _vals(sa, "G_dy_max_m")
             add(f"Obs III: SRPT slightly worse than the driver in G (delay {d})",
                 f"max abs(ΔY) in G: driver {rng(lv)} m, SRPT {rng(sv)} m",
-                bool(lv and sv and min(sv) > max(lv)))
+                (min(sv) > max(lv)) if lv and sv else None)
     sn, sp = _rows(srpt, delay="none"), _rows(srpt, delay="paper")
     if sn and sp:
         diffs = []
