@@ -141,6 +141,30 @@ def test_figures_are_written(report):
         assert f"]({name})" in text
 
 
+def test_paper_figures_and_claims_are_written(report, runs, tmp_path):
+    """Issue 14: Figs. 8, 11 (seven-mode panels) and 12 (observation boxes) and the claims
+    table; Fig. 10b only with a k1 sweep, here a stand-in results table of three points."""
+    from tools.paper_figures import PAPER_FIGURES, k1_table, plot_k1
+
+    text = report["results.md"].read_text()
+    for name in ("exp_fig08_noise.png", "exp_fig11_modes.png", "exp_fig12_obs.png"):
+        img = mpimg.imread(report[name])
+        assert img.shape[0] > 400 and img[..., :3].std() > 0.05, name
+        assert f"]({name})" in text and PAPER_FIGURES[name] in text
+    assert "exp_fig10b_k1.png" not in report
+    claims = _section(text, "Paper claims against ours")
+    assert "| claim (paper) | ours | verdict |" in claims and "Obs I" in claims
+    sweep = tmp_path / "k1"
+    sweep.mkdir()
+    with open(sweep / "results.csv", "w") as f:
+        f.write("point_id,status,operator.k1_radpm,completed,dy_rms_m,dy_max_m\n"
+                "a,ok,0.17,True,0.21,0.65\nb,ok,0.2,True,0.18,0.51\nc,ok,0.3,True,0.24,0.70\n")
+    rows, sel = k1_table(sweep)
+    assert [r["operator.k1_radpm"] for r in rows] == [0.17, 0.2, 0.3] and sel["best"] == 0.2
+    assert plot_k1(sweep, tmp_path / "k1.png") == 0.2
+    assert mpimg.imread(tmp_path / "k1.png")[..., :3].std() > 0.05
+
+
 def test_killed_and_missing_runs_are_reported_as_such(runs, tmp_path):
     src = Path(runs[2]["run_dir"])
     killed = tmp_path / "killed"
