@@ -291,7 +291,8 @@ class VehicleStack:
         lk_hint = state.lk_hint
         if safe_stop:
             steer, la = lookahead_steer(self.track, xl[_SX], xl[_SY], xl[_SYAW], xl[_SU],
-                                        self.lane_keeper, lk_hint)
+                                        side_slip_rad(xl[_SU], xl[_SV]), self.lane_keeper,
+                                        lk_hint)
             lk_hint = la.index
             accel = max(-self.safe_stop_decel, min(0.0, -self.hold.gain_1ps * xl[_SU]))
             u = target_input(steer, accel, p=self.params)

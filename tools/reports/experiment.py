@@ -35,15 +35,18 @@ import numpy as np
 from tools.experiment import EXPERIMENT_GRID, ExperimentCase
 from tools.reports.ekf import HIGHLIGHT, has_estimate, plot_ekf_states, plot_ekf_window
 from tools.reports.figures import plot_timeseries, plot_trajectory, region_bars
-from tools.reports.runs import delay_name, fmt, load_run, md_table, mode_name, noise_set_of
+from tools.reports.runs import (
+    CASE_COLOURS,
+    case_key,
+    delay_name,
+    fmt,
+    load_run,
+    md_table,
+    mode_name,
+)
 
 MODE_ORDER = ("lad", "srpt-actual", "srpt-ekf")
 DELAY_ORDER = ("none", "paper")
-CASE_COLOURS = {("lad", None): "tab:red", ("srpt-actual", None): "tab:blue",
-                ("srpt-ekf", 1): "tab:orange", ("srpt-ekf", 2): "tab:green",
-                ("srpt-ekf", 3): "tab:purple", ("srpt-ekf", 4): "tab:brown",
-                ("srpt-ekf", 5): "tab:cyan"}
-"""One colour per (mode, noise set) on every figure; delay "none" dashed, "paper" solid."""
 EKF_KEYS = (("beta_err_max_deg", ("beta_err_max_deg",)),
             ("yawrate_err_max_radps", ("yawrate_err_max_radps",)),
             ("win_dx_max_m", ("window_0p3s", "dx_max_m")),
@@ -67,12 +70,6 @@ EXPERIMENT_FIGURES = {
                           "into F and H (paper Figs. 15–16)",
 }
 """The experiment's figures and what each shows."""
-
-
-def case_key(summary: dict) -> tuple:
-    """(mode, noise set, delay, seed) of a run, comparable with :class:`ExperimentCase`."""
-    return (summary.get("mode"), noise_set_of(summary), delay_name(summary),
-            summary.get("seed"))
 
 
 def _order(run) -> tuple:
@@ -186,7 +183,7 @@ def observations(rows: list[dict], regions: list[str]) -> list[str]:
 
 def markdown(rows: list[dict], regions: list[str], highlight: list[str],
              missing: list[tuple[str, str]], absent: list[ExperimentCase],
-             figures: list[str]) -> str:
+             figures: list[str], more_figures: dict[str, str] | None = None) -> str:
     """``results.md``: the table split by topic (one row per run in each), the numbers
     behind Observations I–III, what is missing, the figures."""
     def cells(row, keys, digits=3):
@@ -237,7 +234,8 @@ def markdown(rows: list[dict], regions: list[str], highlight: list[str],
         parts.append("")
     parts += ["## Figures", ""]
     for f in figures:
-        parts += [f"- `{f}`: {EXPERIMENT_FIGURES[f]}", "", f"![{Path(f).stem}]({f})", ""]
+        what = {**EXPERIMENT_FIGURES, **(more_figures or {})}[f]
+        parts += [f"- `{f}`: {what}", "", f"![{Path(f).stem}]({f})", ""]
     return "\n".join(parts)
 
 
@@ -362,7 +360,7 @@ def load_runs(run_dirs) -> tuple[list, list[tuple[str, str]]]:
     return sorted(runs, key=_order), missing
 
 
-def write_experiment_report(run_dirs, out_dir, failed=()) -> dict[str, Path]:
+def write_experiment_report(run_dirs, out_dir, failed=(), k1_sweep=None) -> dict[str, Path]:
     """``results.csv``, ``results.md`` and the figures of the paper's experiment in
     ``out_dir``, from the run folders ``run_dirs`` alone; returns name → path.
 
@@ -370,9 +368,12 @@ def write_experiment_report(run_dirs, out_dir, failed=()) -> dict[str, Path]:
     runs, with ``failed`` = (point, error) of the points that failed (listed in
     ``results.md``). A folder that cannot be read (missing, no trajectory) is listed there
     with the reason; one without ``summary.json`` (killed) is reported from its trajectory
-    and marked. ValueError when no folder can be read.
+    and marked. ValueError when no folder can be read. ``k1_sweep``: the folder of a
+    ``k1-tuning`` sweep, for Fig. 10b (:mod:`tools.reports.paper`).
     """
     import matplotlib
+
+    from tools.reports.paper import PAPER_FIGURES, claims_markdown, write_paper_figures
 
     matplotlib.use("Agg")
     runs, missing = load_runs(run_dirs)
@@ -391,10 +392,12 @@ def write_experiment_report(run_dirs, out_dir, failed=()) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = write_figures(runs, labels, out)
+    paths.update(write_paper_figures(runs, out, k1_sweep))  # Figs. 8, 10b, 11, 12
     paths["results.csv"] = out / "results.csv"
     write_csv(rows, paths["results.csv"])
     paths["results.md"] = out / "results.md"
     paths["results.md"].write_text(markdown(
         rows, regions, _highlight(runs[0].track), missing, absent,
-        [p.name for p in paths.values() if p.suffix == ".png"]))
+        [p.name for p in paths.values() if p.suffix == ".png"], PAPER_FIGURES)
+        + "\n" + claims_markdown(rows, k1_sweep))
     return paths

@@ -147,3 +147,14 @@ def md_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
+CASE_COLOURS = {("lad", None): "tab:red", ("srpt-actual", None): "tab:blue",
+                ("srpt-ekf", 1): "tab:orange", ("srpt-ekf", 2): "tab:green",
+                ("srpt-ekf", 3): "tab:purple", ("srpt-ekf", 4): "tab:brown",
+                ("srpt-ekf", 5): "tab:cyan"}
+"""One colour per (mode, noise set) on every figure; delay "none" dashed, "paper" solid."""
+
+
+def case_key(summary: dict) -> tuple:
+    """(mode, noise set, delay, seed) of a run, comparable with :class:`ExperimentCase`."""
+    return (summary.get("mode"), noise_set_of(summary), delay_name(summary),
+            summary.get("seed"))
