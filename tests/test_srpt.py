@@ -184,9 +184,16 @@ def test_srpt_is_slightly_worse_than_lad_in_g_with_delay(srpt_lap, lad_laps):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "Observation III without delay: our driver without delay cuts the U-turn G more than "
-    "with delay (max |dY| 0.272 m against 0.144 m; the delay's lag offsets its corner "
-    "cutting), so there SRPT (0.230 m) is better than the driver, not slightly worse"))
+    "Observation III without delay: in G our driver's max |dY| is 0.272 m without delay, "
+    "0.144 m with it, SRPT 0.230 m. Not chatter of the delta-beta-dY loop (k1*L*dbeta/ddelta "
+    "= 0.48 up to 2 Hz, 0.02 at the 30 Hz operator's 15 Hz Nyquist; steer ripple 0.04 deg "
+    "rms in G, rate limit hit 1 % of G) but the look-ahead's early, slow turn-in: with the "
+    "30-40 ms state-to-wheel latency of --delay none the loop is overdamped (phase margin "
+    "82 deg, dominant mode 0.24 Hz, zeta 0.77), the steer starts 1 m before the U-turn and "
+    "takes 1.56 s (10-90 %) against 1.13 s with the ~0.3 s delay (35 deg, 0.97 Hz, zeta "
+    "0.24), and the car cuts in at the entry (both peak at s = 294.5 m; steady offset "
+    "0.106 m in both). max |dY| in G falls with a constant downlink delay 0/0.1/0.2/0.25 s: "
+    "0.272/0.228/0.178/0.159 m (lap lost at 0.30 s); see README, Observation III"))
 def test_srpt_is_slightly_worse_than_lad_in_g_without_delay(out_dir, plant):
     prompt, _ = lap(out_dir, plant, delay="none")
     lad, _ = lap(out_dir, plant, mode="lad", delay="none")
