@@ -27,9 +27,6 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.optimize import brentq
-from scipy.spatial import cKDTree
-from scipy.special import j0
 
 from common import projection as _pj
 
@@ -104,6 +101,42 @@ class _Piece:
                 + self.k_sin * L / (2 * np.pi) * (1 - np.cos(2 * np.pi * u / L)))
 
 
+def _bessel_j(a: float) -> tuple[float, float]:
+    """(J0(a), J1(a)) by their power series, exact to rounding for |a| ≤ 1.
+
+    J0(a) = Σ (−1)ᵏ (a/2)²ᵏ / (k!)², J1(a) = Σ (−1)ᵏ (a/2)²ᵏ⁺¹ / (k! (k+1)!); for |a| ≤ 1
+    the terms fall by at least 1/(4(k+1)²) each, so 12 terms leave < 1e-30.
+    """
+    q = -0.25 * a * a
+    t0, t1 = 1.0, 0.5 * a  # the k-th terms
+    j0, j1 = t0, t1
+    for k in range(1, 12):
+        t0 *= q / (k * k)
+        t1 *= q / (k * (k + 1))
+        j0 += t0
+        j1 += t1
+    return j0, j1
+
+
+def _lane_change_amplitude(ratio: float) -> float:
+    """The root A ∈ (0, _LC_A_MAX) of f(A) = sin(A)·J0(A) − ratio, for 0 < ratio < f(A_MAX).
+
+    Newton's method from A = ratio: f(A) ≈ A − 5A³/12 is increasing and concave on
+    [0, 0.75], so f(ratio) ≤ 0 and the iterates rise monotonically to the root; the
+    iteration stops when a step no longer raises A (the root to rounding).
+    """
+    a = ratio
+    for _ in range(100):
+        j0, j1 = _bessel_j(a)
+        f = math.sin(a) * j0 - ratio
+        df = math.cos(a) * j0 - math.sin(a) * j1  # J0' = −J1
+        step = -f / df
+        if not step > 0.0:
+            break
+        a += step
+    return a
+
+
 def _lane_change(length_m: float, offset_m: float, where: str) -> _Piece:
     """κ = K sin(2πs/L) with K such that the lateral offset is exactly ``offset_m``.
 
@@ -112,9 +145,9 @@ def _lane_change(length_m: float, offset_m: float, where: str) -> _Piece:
     the small-angle root is K = 2π·offset/L². Δy(A) is monotone for A ≤ 0.75.
     """
     ratio = abs(offset_m) / length_m
-    if ratio >= math.sin(_LC_A_MAX) * j0(_LC_A_MAX):
+    if ratio >= math.sin(_LC_A_MAX) * _bessel_j(_LC_A_MAX)[0]:
         raise ValueError(f"{where}.offset_m: |{offset_m}| too large for length_m {length_m}")
-    a = brentq(lambda a: math.sin(a) * j0(a) - ratio, 0.0, _LC_A_MAX, xtol=1e-15)
+    a = _lane_change_amplitude(ratio)
     return _Piece(length_m, k_sin=math.copysign(2 * np.pi * a / length_m, offset_m))
 
 
@@ -241,7 +274,6 @@ class Track:
     regions: tuple[Region, ...]
     gusts: tuple[Gust, ...] = ()
     cones_xy_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    _tree: cKDTree = field(init=False, repr=False)
 
     def __post_init__(self):
         names = ("s_m", "x_m", "y_m", "heading_rad", "curvature_1pm")
@@ -259,7 +291,6 @@ class Track:
         for n, a in (*zip(names, arrays, strict=True), ("cones_xy_m", cones)):
             a.flags.writeable = False
             object.__setattr__(self, n, a)
-        object.__setattr__(self, "_tree", cKDTree(np.column_stack(arrays[1:3])))
         object.__setattr__(self, "_nx", -np.sin(arrays[3]))  # unit left normal
         object.__setattr__(self, "_ny", np.cos(arrays[3]))
         object.__setattr__(self, "_starts", [r.s_start_m for r in self.regions])
@@ -441,10 +472,10 @@ class Track:
         """Project one point on the centre line.
 
         With ``hint`` (a previous ``Projection.index``) only ±LOCAL_WINDOW samples are
-        searched; the global k-d tree search is used without a hint, or when the local
-        nearest sample is at the window edge or farther than LOCAL_MAX_DIST_M (so the
-        result equals the global one unless the track comes within ~2·LOCAL_MAX_DIST_M of
-        itself).
+        searched; the global search (:meth:`nearest_sample`) is used without a hint, or
+        when the local nearest sample is at the window edge or farther than
+        LOCAL_MAX_DIST_M (so the result equals the global one unless the track comes
+        within ~2·LOCAL_MAX_DIST_M of itself).
         """
         if self._local is None:  # the compiled function is shared by all tracks
             object.__setattr__(self, "_local", Locator(self, _pj.local_function(
@@ -467,12 +498,33 @@ class Track:
         table = ca.MX(ca.DM(self._table_flat))
         return table[first + ca.DM(list(range(count)))], float(self.s_m.size)
 
+    def nearest_sample(self, xs_m, ys_m) -> np.ndarray:
+        """Index of the sample nearest to each query point (the global search), an array.
+
+        A brute-force argmin of the squared distances to all samples, in blocks of
+        queries small enough to stay in the CPU cache; the first of equally near samples
+        wins.
+        """
+        qx = np.asarray(xs_m, dtype=float).reshape(-1, 1)
+        qy = np.asarray(ys_m, dtype=float).reshape(-1, 1)
+        x, y = self._interp[1], self._interp[2]
+        out = np.empty(qx.shape[0], dtype=np.intp)
+        step = max(1, _NEAREST_BLOCK // x.size)
+        for i in range(0, qx.shape[0], step):  # (x − qx)² + (y − qy)², in place
+            d2 = np.subtract(x, qx[i:i + step])
+            d2 *= d2
+            dy = np.subtract(y, qy[i:i + step])
+            dy *= dy
+            d2 += dy
+            out[i:i + step] = d2.argmin(axis=1)
+        return out
+
     def project_many(self, xs_m, ys_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised global projection: arrays (s_m, dy_m, index) for whole runs."""
         qx, qy = np.asarray(xs_m, dtype=float).ravel(), np.asarray(ys_m, dtype=float).ravel()
         if qx.size == 0:
             return np.zeros(0), np.zeros(0), np.zeros(0, dtype=int)
-        k = np.asarray(self._tree.query(np.column_stack((qx, qy)))[1])
+        k = self.nearest_sample(qx, qy)
         rows = self._table[(k + _PAD - 2)[:, None] + np.arange(_pj.BLOCK)]
         fun = _compiled(_pj.foot_function()).map(qx.size)
         out = np.asarray(fun(np.vstack((qx, qy)), rows.reshape(qx.size, -1).T, k[None, :],
@@ -483,6 +535,7 @@ class Track:
 _new_tuple = tuple.__new__  # Projection's fields in order, without its __new__'s frame
 _PAD = LOCAL_WINDOW + 4  # padding rows at each end of Track._table (whole windows)
 _FAR_M = 1e150  # coordinate of a padding row: farther than any query point
+_NEAREST_BLOCK = 1 << 16  # distances per block of Track.nearest_sample (512 KiB)
 
 
 def _compiled(fun):
@@ -499,7 +552,7 @@ class Locator:
     ``(q_x, q_y, h, forced, *extra)`` whose window comes from :meth:`Track.window_expr`
     (the caller sets the extra entries in ``params`` before the call); its first output
     follows the layout :class:`common.projection.Out`. When the local search reports
-    failure it calls again with the global (k-d tree) nearest sample. Holds the
+    failure it calls again with the global nearest sample (:meth:`Track.nearest_sample`). Holds the
     function's buffers: not for concurrent use from several threads.
     """
 
@@ -547,7 +600,7 @@ class Locator:
         return self._out.tolist()
 
     def _global(self, x_m: float, y_m: float) -> int:
-        return int(self.track._tree.query((x_m, y_m))[1])
+        return int(self.track.nearest_sample(x_m, y_m)[0])
 
     def _eval_windowed(self) -> None:
         first = (int(self.params[2]) - LOCAL_WINDOW - 2 + _PAD) * _pj.ROW

@@ -101,6 +101,31 @@ def test_double_lane_change_offsets_exact():
     assert k_peak == pytest.approx(2 * math.pi * 3.5 / 30**2, rel=0.01)
 
 
+def test_lane_change_amplitude_is_the_root_of_sin_a_j0_a():
+    """The closed-form J0 series and Newton's root against scipy (an independent reference)."""
+    from scipy.special import j0, j1
+
+    a = np.linspace(0.0, 1.0, 201)
+    got = np.array([track_mod._bessel_j(v) for v in a])
+    np.testing.assert_allclose(got[:, 0], j0(a), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got[:, 1], j1(a), rtol=0, atol=1e-15)
+    for ratio in (1e-6, 0.01, 3.5 / 30, 3.5 / 25, 0.3, 0.45, 0.49):
+        amp = track_mod._lane_change_amplitude(ratio)
+        assert 0.0 < amp < 0.75
+        assert math.sin(amp) * j0(amp) == pytest.approx(ratio, rel=0, abs=2e-16)
+
+
+def test_nearest_sample_matches_a_kd_tree():
+    rng = np.random.default_rng(3)
+    qx = rng.uniform(TRACK.x_m.min() - 20, TRACK.x_m.max() + 20, 3000)
+    qy = rng.uniform(TRACK.y_m.min() - 20, TRACK.y_m.max() + 20, 3000)
+    tree = cKDTree(np.column_stack((TRACK.x_m, TRACK.y_m)))
+    np.testing.assert_array_equal(TRACK.nearest_sample(qx, qy), tree.query(
+        np.column_stack((qx, qy)))[1])
+    assert TRACK.nearest_sample(TRACK.x_m[17], TRACK.y_m[17]).tolist() == [17]
+    assert TRACK.nearest_sample([], []).shape == (0,)
+
+
 def test_slalom_cones():
     cones = TRACK.cones_xy_m
     assert cones.shape == (6, 2)
