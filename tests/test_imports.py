@@ -139,14 +139,27 @@ def test_no_import_cycles_in_tools_even_through_imports_inside_functions():
 @pytest.mark.parametrize("module, absent", [
     ("netem.proxy", ("scipy", "casadi", "matplotlib", "rerun")),
     ("netem.models", ("scipy",)),
-    ("operator_side.node", ("scipy.stats", "casadi", "matplotlib", "rerun")),
-    ("vehicle_side.node", ("scipy.stats", "matplotlib", "rerun")),
+    ("operator_side.node", ("scipy", "casadi", "matplotlib", "rerun")),
+    ("vehicle_side.node", ("scipy", "matplotlib", "rerun")),
+    ("common.track", ("scipy", "casadi", "matplotlib", "rerun")),
     ("tools.cli", ("numpy", "scipy", "casadi", "matplotlib", "rerun", "zenoh")),
     ("tools.runner", ("scipy", "casadi", "matplotlib", "rerun")),
 ])
 def test_node_modules_import_only_what_their_role_needs(module, absent):
     code = (f"import sys, {module}; import tools.cli; tools.cli.build_parser(); "
             f"print(' '.join(m for m in {absent!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT).stdout
+    assert out.strip() == ""
+
+
+def test_building_and_projecting_on_the_track_needs_no_scipy():
+    """What a node does with the track at start-up (load it, the first global projection,
+    the lane changes' root) runs on numpy and the compiled projection alone."""
+    code = ("import sys; from common.config import load_config; from tools import runner; "
+            "t = runner.load_track(load_config(None, [])); t.project(1.0, 0.5); "
+            "t.project_many([1.0], [0.5]); "
+            "print(' '.join(m for m in ('scipy', 'matplotlib') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=ROOT).stdout
     assert out.strip() == ""
