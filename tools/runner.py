@@ -175,6 +175,11 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                   viz=None) -> None:
     """The three nodes as separate processes talking over Zenoh on loopback.
 
+    The three start at once, none waits for another to be built: each opens its session
+    and waits for its peers (``zenoh.startup_timeout_s``). The vehicle loads its compiled
+    CasADi code from the cache, or compiles it on a first start on a fresh machine (seconds;
+    it is then inside the peers' start-up timeout).
+
     ``viz``: also an ``srpt viz`` process (a Zenoh client of the proxy), started before the
     vehicle and the operator so that it sees their first samples.
     """
@@ -291,10 +296,6 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None) -> dict:
     ``viz_stats.json`` in the run folder.
     """
     cfg, run_dir = prepare_run(cfg)
-    if cfg.transport == "zenoh":
-        from vehicle_side.stack import warm_up
-
-        warm_up(cfg)  # compile once here, not inside the nodes' start-up timeout
     t0 = time.perf_counter()
     results = None
     if cfg.transport == "inprocess":
