@@ -15,8 +15,10 @@ Zenoh "overall" includes starting the three node processes.
 
 ``srpt bench startup`` imports, in a fresh interpreter per try, what each node process
 (``srpt netem|operator|vehicle``) imports before its loop, and ``srpt --help``'s parser,
-and prints the best wall time of the imports and the best CPU time of the whole
-interpreter (less sensitive to other load on the machine) with the heavy packages loaded.
+then builds the role's node as the process does (track, compiled code from the cache; on
+an in-memory bus instead of a Zenoh session), and prints the best wall time of the
+imports and of the build and the best CPU time of the whole interpreter (less sensitive to
+other load on the machine) with the heavy packages loaded.
 
 ``srpt bench proxy`` sends vehicle states through a wall-clock proxy over Zenoh on
 loopback and prints how late they arrive against their send time plus the applied delay
@@ -57,7 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="run folders (default: a temporary folder, removed afterwards)")
     br.add_argument("--json", action="store_true", help="print the figures as JSON")
     br.set_defaults(func=bench_run)
-    bs = bsub.add_parser("startup", help="import time of each node process before its loop")
+    bs = bsub.add_parser("startup", help="import and build time of each node process "
+                         "before its loop")
     bs.add_argument("--repeat", type=int, default=5,
                     help="fresh interpreters per role; the best is reported (default 5)")
     bs.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -242,35 +245,44 @@ STARTUP_IMPORTS = {"srpt --help": (),
                    "netem": (*_NODE_BASE, "netem.presets", "netem.proxy"),
                    "operator": (*_NODE_BASE, "operator_side.node"),
                    "vehicle": (*_NODE_BASE, "vehicle_side.node")}
+STARTUP_BUILD = {"netem": "make_proxy", "operator": "make_operator",
+                 "vehicle": "make_vehicle"}
 HEAVY = ("scipy", "scipy.stats", "scipy.optimize", "scipy.spatial", "casadi", "matplotlib",
          "rerun", "zenoh")
 
 
 def bench_startup(args: argparse.Namespace) -> int:
-    """Best-of-``repeat`` import time per node role, each in a fresh interpreter."""
+    """Best-of-``repeat`` import and build time per node role, each in a fresh interpreter."""
     import subprocess
     import sys
 
     result: dict = {}
     for role, modules in STARTUP_IMPORTS.items():
+        build = (f"from common.config import load_config; from common.transport import "
+                 f"InMemoryBus; tools.runner.{STARTUP_BUILD[role]}(load_config(None, []), "
+                 f"InMemoryBus().transport(), None); " if role in STARTUP_BUILD else "")
         code = ("import sys, time; t0 = time.perf_counter(); import tools.cli; "
                 "tools.cli.build_parser(); "
                 + "".join(f"import {m}; " for m in modules)
-                + "dt = time.perf_counter() - t0; "
-                f"print(dt, time.process_time(), *[m for m in {HEAVY!r} if m in sys.modules])")
-        best, cpu, heavy = float("inf"), float("inf"), []
+                + "t1 = time.perf_counter(); " + build + "t2 = time.perf_counter(); "
+                f"print(t1 - t0, t2 - t1, time.process_time(), "
+                f"*[m for m in {HEAVY!r} if m in sys.modules])")
+        best, built, cpu, heavy = float("inf"), float("inf"), float("inf"), []
         for _ in range(args.repeat):
             out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                  check=True).stdout.split()
-            best, cpu, heavy = min(best, float(out[0])), min(cpu, float(out[1])), out[2:]
-        result[role] = {"import_s": best, "process_cpu_s": cpu, "heavy": heavy}
+            best, built = min(best, float(out[0])), min(built, float(out[1]))
+            cpu, heavy = min(cpu, float(out[2])), out[3:]
+        result[role] = {"import_s": best, "build_s": built, "process_cpu_s": cpu,
+                        "heavy": heavy}
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
     base = result["srpt --help"]["import_s"]
     for role, r in result.items():
         print(f"{role:>12}: imports {r['import_s']:.3f} s ({r['import_s'] / base:.1f}x srpt "
-              f"--help), process CPU {r['process_cpu_s']:.3f} s, loads "
+              f"--help), builds its node {r['build_s']:.3f} s, process CPU "
+              f"{r['process_cpu_s']:.3f} s, loads "
               f"{', '.join(r['heavy']) or 'none of ' + ', '.join(HEAVY)}")
     return 0
 
