@@ -185,6 +185,11 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                   viz=None, telemetry_log: bool = False) -> None:
     """The three nodes as separate processes talking over Zenoh on loopback.
 
+    The three start at once, none waits for another to be built: each opens its session
+    and waits for its peers (``zenoh.startup_timeout_s``). The vehicle loads its compiled
+    CasADi code from the cache, or compiles it on a first start on a fresh machine (seconds;
+    it is then inside the peers' start-up timeout).
+
     ``viz``: also an ``srpt viz`` process (a Zenoh client of the proxy), started before the
     vehicle and the operator so that it sees their first samples; ``telemetry_log``: a
     telemetry recorder in this process, a Zenoh client of the proxy too.
@@ -314,10 +319,6 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     channel to ``telemetry.log`` in the run folder (``srpt run --mcap``).
     """
     cfg, run_dir = prepare_run(cfg)
-    if cfg.transport == "zenoh":
-        from vehicle_side.stack import warm_up
-
-        warm_up(cfg)  # compile once here, not inside the nodes' start-up timeout
     t0 = time.perf_counter()
     results = None
     if cfg.transport == "inprocess":

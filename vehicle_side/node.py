@@ -31,7 +31,7 @@ from common.transport import Transport
 from vehicle_side.nmpc import Nmpc
 from vehicle_side.plant import Plant
 from vehicle_side.recorder import VehicleRecorder, ekf_values, nmpc_values, vehicle_values
-from vehicle_side.stack import TICK_US, VehicleStack, warm_up  # noqa: F401
+from vehicle_side.stack import TICK_US, VehicleStack
 from vehicle_side.watchdog import Watchdog
 
 

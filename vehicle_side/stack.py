@@ -53,18 +53,6 @@ _EX = [int(i) for i in (EX.X, EX.Y, EX.YAW, EX.VX, EX.BETA, EX.YAW_RATE, EX.FY_F
                         EX.STEER)]
 
 
-def warm_up(cfg: RunConfig) -> None:
-    """Compile (or load from the cache) the vehicle's CasADi code for ``cfg.mode``.
-
-    Called by the launcher before it starts the node processes, so that a first start on a
-    fresh machine does not spend its peers' start-up timeout compiling.
-    """
-    stack = VehicleStack.from_config(cfg, Track.default())
-    if stack.ekf_params is not None:
-        state = stack.initial()
-        step_10ms(state.ekf, ekf_input(0.0, 0.0), np.array([0, 0, 1.0, 0]), stack.ekf_params)
-
-
 def side_slip_rad(u_mps: float, v_mps: float) -> float:
     """β = atan2(v, max(|u|, 0.01)), rad: the plant's definition (output ``Y.BETA``)."""
     return math.atan2(v_mps, max(abs(u_mps), 0.01))
