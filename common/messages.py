@@ -275,7 +275,7 @@ def _map_len(data) -> int:
     if 0x80 <= b <= 0x8F:
         return b & 0x0F
     if b == 0xDE:
-        return int.from_bytes(data[1:3], "big")
+        return data[1] << 8 | data[2]
     if b == 0xDF:
         return int.from_bytes(data[1:5], "big")
     return -1
@@ -283,14 +283,17 @@ def _map_len(data) -> int:
 
 def decode(data: bytes | bytearray | memoryview) -> Message:
     """The message in ``data``; :class:`DecodeError` with a reason if it is not valid."""
-    try:
-        nbytes = memoryview(data).nbytes  # len() of a memoryview counts items, not bytes
-    except TypeError:
-        raise DecodeError(f"payload must be bytes, got {type(data).__name__}") from None
+    if type(data) is not bytes:
+        try:
+            size = memoryview(data).nbytes  # len() of a memoryview counts items, not bytes
+        except TypeError:
+            raise DecodeError(f"payload must be bytes, got {type(data).__name__}") from None
+        if size > MAX_MESSAGE_BYTES + FRAME_BYTES:  # checked before copying
+            raise DecodeError(f"message of {size} bytes exceeds the limit")
+        data = bytes(data)  # the raw bytes of any buffer (a view of floats indexes floats)
+    nbytes = len(data)
     if nbytes > MAX_MESSAGE_BYTES + FRAME_BYTES:
         raise DecodeError(f"message of {nbytes} bytes exceeds the limit")
-    if type(data) is not bytes:
-        data = bytes(data)  # the raw bytes of any buffer (a view of floats indexes floats)
     try:
         msg = _DECODER.decode(data)
     except msgspec.DecodeError as exc:  # ValidationError included

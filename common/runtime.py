@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
+import msgspec
 
 from common import keys
 from common.clock import RunClock
@@ -120,10 +121,16 @@ class RunLog:
                 self._f = None
 
 
+_LOG_ENCODER = msgspec.msgpack.Encoder()
+
+
 def _write_records(f, recs: list) -> None:
     """Pack ``recs`` (emptied) and write them whole to the unbuffered file ``f``."""
-    pack = msgpack.Packer(use_bin_type=True).pack
-    view = memoryview(b"".join(map(pack, recs)))
+    buf = bytearray()
+    append = _LOG_ENCODER.encode_into
+    for rec in recs:  # one msgpack array per record, one after the other
+        append(rec, buf, -1)
+    view = memoryview(buf)
     recs.clear()
     while view:
         n = f.write(view)
@@ -542,12 +549,15 @@ class Node(Endpoint, ABC):
         the outboxes then send the step's promises."""
         if self._loop_start_ns is None:
             self._loop_start_ns = time.perf_counter_ns()
+        delivered = {}
         with self._lock:  # = holding self.wake
-            delivered = {d: ib.take(t_us) for d, ib in self.inboxes.items()}
+            for direction, inbox in self.inboxes.items():
+                delivered[direction] = inbox.take(t_us)
         self.t_us = t_us
-        self.clock.advance(t_us)
+        clock = self.clock
+        clock.advance(t_us)
         self.tick(t_us, delivered)
-        if self.clock.conservative:
+        if clock.conservative:
             for direction, box in self.outboxes.items():
                 box.end_step(t_us, self.next_send_us(direction))
 

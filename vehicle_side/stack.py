@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -97,11 +96,13 @@ class Estimate(NamedTuple):
     def of_plant(cls, x: list[float], y: list[float]) -> Estimate:
         """From the plant state ``x`` and outputs ``y`` (lists of floats)."""
         u = x[_SU]
-        return cls(x[_SX], x[_SY], x[_SYAW], u, math.atan2(x[_SV], max(abs(u), 0.01)), x[_SR],
-                   y[_YFYF], y[_YFYR], x[_SSTEER])  # β as side_slip_rad
+        return _new_tuple(cls, (x[_SX], x[_SY], x[_SYAW], u,
+                                math.atan2(x[_SV], max(abs(u), 0.01)),  # β as side_slip_rad
+                                x[_SR], y[_YFYF], y[_YFYR], x[_SSTEER]))
 
 
 _MESSAGE_FIELDS = tuple("est_" + name for name in Estimate._fields)
+_new_tuple = tuple.__new__  # a NamedTuple from its fields in order, without its __new__'s frame
 
 
 def nmpc_start(est: Estimate, lat_speed_mps: float | None = None) -> np.ndarray:
@@ -118,9 +119,8 @@ def nmpc_start(est: Estimate, lat_speed_mps: float | None = None) -> np.ndarray:
     return z
 
 
-@dataclass(frozen=True, slots=True)
-class StackState:
-    """Everything that changes from tick to tick, passed in and returned."""
+class StackState(NamedTuple):
+    """Everything that changes from tick to tick, passed in and returned (immutable)."""
 
     x: np.ndarray
     """Plant state (layout :class:`~vehicle_side.plant.S`)."""
@@ -255,9 +255,8 @@ class VehicleStack:
         t0 = time.perf_counter()
         env, proj = self.env_of(state.xl, state.hint)
         t1 = time.perf_counter()
-        if not (math.isfinite(est.x_m) and math.isfinite(est.y_m)
-                and math.isfinite(est.yaw_rad)):
-            Pose2(est.x_m, est.y_m, est.yaw_rad)  # raises the ValueError naming the field
+        if not math.isfinite(est.x_m + est.y_m + est.yaw_rad):  # one of them is not finite
+            Pose2(est.x_m, est.y_m, est.yaw_rad)  # (or the sum overflowed): raises naming it
         history = state.history  # only the SRPT modes place references
         if self.srpt:
             history = history[1 - HISTORY_TICKS:] + ((t_us, est.x_m, est.y_m, est.yaw_rad),)
@@ -325,11 +324,11 @@ class VehicleStack:
                 reset = True
                 events.append(("info", f"EKF reset: {info.reset}"))
         t4 = time.perf_counter()
-        new = StackState(x, xl, yl, ekf, nmpc_state, u_nmpc, nmpc_stop, last_solve,
-                         proj.index, lk_hint, history)
-        return new, StepOutput(proj, steer, accel, res, ref, tuple(events), unplaceable,
-                               reset, stopped, t1 - t0, t3 - t2,
-                               t4 - t3 if ekf is not None else 0.0)
+        new = _new_tuple(StackState, (x, xl, yl, ekf, nmpc_state, u_nmpc, nmpc_stop, last_solve,
+                                      proj.index, lk_hint, history))
+        return new, _new_tuple(StepOutput, (proj, steer, accel, res, ref, tuple(events),
+                                            unplaceable, reset, stopped, t1 - t0, t3 - t2,
+                                            t4 - t3 if ekf is not None else 0.0))
 
     def reference(self, est: Estimate, command, history) -> tuple[float, float, float,
                                                                    float] | None:
