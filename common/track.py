@@ -243,6 +243,11 @@ class Track:
     cones_xy_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     width_m: np.ndarray | None = None
     """Road width at each sample, m (centred on the centre line), or None: no road edge."""
+    joints_s_m: tuple[float, ...] = ()
+    """Arc lengths where one piece of a TOML course meets the next (straight, clothoid, arc,
+    lane change, slalom weave): the curvature is continuous there but its slope may jump, so
+    :func:`common.track_csv.export_points` puts a point on each (a smoothing spline through
+    points that straddle such a joint rounds it). Empty for a CSV course."""
     _tree: cKDTree = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -351,7 +356,8 @@ class Track:
             raise ValueError("gust must be an array of tables ([[gust]])")
         gusts = tuple(cls._gust(g, i, regions, s_m, h_m) for i, g in enumerate(gust_list))
         top.done()
-        return cls(name, s_m, x_m, y_m, h_m, k_m, regions, gusts, cxy)
+        joints = tuple(float(v) for v in np.cumsum([p.length_m for p in pieces])[:-1])
+        return cls(name, s_m, x_m, y_m, h_m, k_m, regions, gusts, cxy, joints_s_m=joints)
 
     @staticmethod
     def _gust(gd: Any, i: int, regions: tuple[Region, ...], s_m, h_m) -> Gust:

@@ -373,14 +373,17 @@ def crosswind_profile(track: Track, s_m: np.ndarray) -> np.ndarray:
 
 def export_points(track: Track, step_m: float = 1.0) -> np.ndarray:
     """Arc lengths of the exported points: every ``step_m``, each region start and each gust
-    centre (so that region boundaries and gust peaks are points), and the end."""
+    centre (so that region boundaries and gust peaks are points), each joint of the course's
+    pieces (``Track.joints_s_m``: where the curvature's slope jumps, which a cubic spline
+    can follow only at a point), and the end."""
     if not step_m > 0:
         raise ValueError(f"step_m must be > 0, got {step_m}")
     extra = np.array([r.s_start_m for r in track.regions] +
-                     [g.s_center_m for g in track.gusts] + [track.length_m])
+                     [g.s_center_m for g in track.gusts] + list(track.joints_s_m)
+                     + [track.length_m])
     grid = np.arange(0.0, track.length_m, step_m)
-    # a grid point closer than step/4 to a region start or gust centre gives way to it
-    keep = np.min(np.abs(grid[:, None] - extra[None, :]), axis=1) >= step_m / 4
+    # a grid point closer than step/2 to one of these gives way to it (no spacing < step/2)
+    keep = np.min(np.abs(grid[:, None] - extra[None, :]), axis=1) >= step_m / 2
     return np.unique(np.concatenate((grid[keep], extra)))
 
 

@@ -69,6 +69,8 @@ def test_export_round_trip_gives_back_the_toml_course(files, tmp_path):
     track = Track.from_file(clean)  # the .csv dispatch
     assert isinstance(track, SurveyedTrack) and track.name == "paper"
     e = compare(track, PAPER)
+    # measured: 0.15 mm, 0.018°, 0.0019 1/m (the export puts a point on every joint where
+    # the curvature's slope jumps; without them, 1.06 mm, 0.165°, 0.015 1/m in the slalom)
     assert e["pos_max"] < 1e-3 and e["head_max_deg"] < 0.1 and e["k_max"] < 0.01, e
     assert track.length_m == pytest.approx(PAPER.length_m, abs=2e-3)
     assert [(r.name, r.mu) for r in track.regions] == [(r.name, r.mu) for r in PAPER.regions]
@@ -79,25 +81,36 @@ def test_export_round_trip_gives_back_the_toml_course(files, tmp_path):
                                    atol=2e-3)
     s = np.linspace(0, PAPER.length_m, 2001)
     np.testing.assert_allclose(track.mu_at(s[5:-5]), PAPER.mu_at(s[5:-5]))
-    assert track.fit.residual_max_m < 1e-4 and track.width_m is None
+    # the GCV fit leaves up to 0.15 mm at the points on clothoid joints (B's R = 8 m)
+    assert track.fit.residual_max_m < 3e-4 and track.width_m is None
     # and CSV → CSV
     again = tmp_path / "again.csv"
     write_track_csv(track, again, 1.0)
     e2 = compare(load_csv_track(again), track)
-    assert e2["pos_max"] < 1e-3 and e2["k_max"] < 0.01
+    # measured 1.0 mm, 0.014 1/m (in the slalom): a CSV course has no joints, so this 1 m
+    # export drops the points on the TOML course's joints and its spline rounds them
+    assert e2["pos_max"] < 2e-3 and e2["k_max"] < 0.02, e2
 
 
 def test_noisy_survey_gives_back_the_course_within_tolerance(files):
     """Points of the paper course 1 m apart with σ = 3 cm of noise per axis. Tolerances
-    (about 1.5x the values measured with this seed): position RMS 2.5 cm / max 8 cm,
-    heading RMS 0.8° / max 3°, curvature RMS 0.012 1/m / max 0.05 1/m (the tightest
-    curvature is 1/8 m), length ±5 cm, region starts ±15 cm."""
+    (about 1.5x the values measured with this seed: position RMS 1.5 cm / max 4.7 cm,
+    heading RMS 0.65° / max 2.15°, curvature RMS 0.014 1/m / max 0.059 1/m; the tightest
+    curvature is 1/8 m): position RMS 2.5 cm / max 8 cm, heading RMS 1.0° / max 3.2°,
+    curvature RMS 0.02 1/m / max 0.09 1/m, length ±5 cm, region starts ±15 cm.
+
+    The heading and curvature errors are larger than on the issue-16 course (ISO lane
+    changes, 18.5 m weaves: 0.47° / 1.9°, 0.008 / 0.030 1/m) everywhere, the straights
+    included: the tighter lane changes and weaves of issue 14 are rougher data, so GCV picks
+    a smaller λ for the whole course (residual RMS 19.5 mm, was 22.1 mm, both with the
+    export of issue 16) and passes more of the noise. Noise seeds 1-5 give heading max
+    1.9-3.1° and curvature max 0.045-0.063 1/m."""
     _, noisy = files
     track = load_csv_track(noisy)
     e = compare(track, PAPER)
     assert e["pos_rms"] < 0.025 and e["pos_max"] < 0.08, e
-    assert e["head_rms_deg"] < 0.8 and e["head_max_deg"] < 3.0, e
-    assert e["k_rms"] < 0.012 and e["k_max"] < 0.05, e
+    assert e["head_rms_deg"] < 1.0 and e["head_max_deg"] < 3.2, e
+    assert e["k_rms"] < 0.02 and e["k_max"] < 0.09, e
     assert track.length_m == pytest.approx(PAPER.length_m, abs=0.05)
     for a, b in zip(track.regions, PAPER.regions, strict=True):
         assert a.name == b.name and a.mu == b.mu
@@ -116,17 +129,21 @@ def _lap(track_file, tmp_path, extra=()):
 
 @pytest.mark.slow
 def test_lap_on_the_noisy_survey_matches_the_lap_on_the_clean_course(files, tmp_path):
-    """SRPT (actual states, the paper's delay): region-wise max |ΔY| within 3 cm and RMS ΔY
-    within 1 cm of the lap on the TOML course (ΔY measured from each run's own centre
-    line; measured: ≤ 1.0 cm and ≤ 0.45 cm)."""
+    """SRPT (actual states, the paper's delay): region-wise max |ΔY| within 4.5 cm and RMS
+    ΔY within 1.5 cm of the lap on the TOML course (ΔY measured from each run's own centre
+    line; measured with this seed: ≤ 2.9 cm, in G's μ = 0.33 U-turn, and ≤ 0.4 cm; noise
+    seeds 1-3: ≤ 2.7 cm and ≤ 1.2 cm). On the issue-16 course it was ≤ 1.0 cm and ≤ 0.45 cm;
+    on the issue-14 course, before the export put points on the joints, 1.6 cm and 0.56 cm
+    (seeds 1, 2: ≤ 2.7 cm, ≤ 1.0 cm): the noise on the unevenly spaced points around G's
+    clothoid joints moves its lap by 1.7-2.9 cm instead of 0.3-0.7 cm."""
     _, noisy = files
     ref, lap = _lap(None, tmp_path), _lap(noisy, tmp_path)
     assert ref["completed"] and lap["completed"]
     for name, r in ref["regions"].items():
         got = lap["regions"][name]
-        assert abs(got["dy_max_m"] - r["dy_max_m"]) < 0.03, (name, got, r)
-        assert abs(got["dy_rms_m"] - r["dy_rms_m"]) < 0.01, (name, got, r)
-    assert abs(lap["dy_max_m"] - ref["dy_max_m"]) < 0.03
+        assert abs(got["dy_max_m"] - r["dy_max_m"]) < 0.045, (name, got, r)
+        assert abs(got["dy_rms_m"] - r["dy_rms_m"]) < 0.015, (name, got, r)
+    assert abs(lap["dy_max_m"] - ref["dy_max_m"]) < 0.045
     assert lap["off_road"] is None  # no width column
 
 
@@ -244,7 +261,7 @@ def test_cli_info_export_plot(files, tmp_path, capsys):
     _, noisy = files
     assert main(["track", "info", "--track", str(noisy)]) == 0
     out = capsys.readouterr().out
-    assert "smoothing fit to 443 surveyed points: residual RMS" in out
+    assert "smoothing fit to 439 surveyed points: residual RMS" in out
     assert "smallest radius" in out
     assert main(["track", "info", "--track", str(EXAMPLE), "--json"]) == 0
     import json
@@ -319,8 +336,15 @@ def _traj(run_dir):
 @pytest.mark.slow
 def test_laps_on_the_example_course_and_leaving_the_road(tmp_path):
     """SRPT stays on the example course's 3-3.5 m road; the look-ahead driver under the
-    paper's delay on the same course narrowed to 0.6 m leaves it in the wet corner. The
-    summary's ``off_road`` is recomputed from the trajectory file; the report draws it."""
+    paper's delay, driving at 27 km/h on the same course narrowed to 0.6 m, leaves it in the
+    wet corner. The summary's ``off_road`` is recomputed from the trajectory file; the
+    report draws it.
+
+    Why 27 km/h: at V_Ref = 22 km/h the issue-14 look-ahead law (along the CG's velocity)
+    holds the R = 20 m wet corner to 0.12 m, inside the 0.3 m half width. At 27 km/h the
+    delayed driver runs 0.47 m wide there (leaves at s ≈ 134 m, 0.17 m beyond the edge,
+    ~3.9 s off; measured), while it stays on the road before the corner (≤ 0.14 m);
+    25 km/h is marginal (0.016 m beyond), 30 km/h loses the car in the lane change."""
     s = _lap(EXAMPLE, tmp_path)
     assert s["completed"] and list(s["regions"]) == ["approach", "lane_change", "crosswind",
                                                      "wet_corner", "exit"]
@@ -329,7 +353,7 @@ def test_laps_on_the_example_course_and_leaving_the_road(tmp_path):
     assert not s["off_road"]["left_road"] and s["off_road"]["max_beyond_edge_m"] < -1.0
     narrow = tmp_path / "narrow.csv"
     narrow.write_text(EXAMPLE.read_text().replace(",3.5,", ",0.6,").replace(",3,", ",0.6,"))
-    lad = _lap(narrow, tmp_path, ["mode=lad"])
+    lad = _lap(narrow, tmp_path, ["mode=lad", "vehicle.speed_kph=27"])
     road = lad["off_road"]
     assert road == off_road_summary(load_csv_track(narrow), *_traj(lad["run_dir"]), 0.01)
     assert road["left_road"] and road["time_s"] > 0.1 and road["max_beyond_edge_m"] > 0.05
