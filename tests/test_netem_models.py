@@ -31,9 +31,12 @@ from netem.presets import (
     load_link_pair,
 )
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "cicv5g"
-URBAN = SHARED / "urban_n78_v20_run01.csv"
-needs_urban = pytest.mark.skipif(not URBAN.is_file(), reason=f"shared data missing: {URBAN}")
+PACKAGED = Path(__file__).resolve().parents[1] / "netem" / "data" / "cicv5g"
+URBAN = PACKAGED / "urban_n78_v20_run01.csv"
+"""The measured 5G trace as shipped with the package (a copy of shared/data/cicv5g)."""
+SHARED_URBAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "cicv5g" / URBAN.name
+needs_shared = pytest.mark.skipif(not SHARED_URBAN.is_file(),
+                                  reason=f"shared data missing: {SHARED_URBAN}")
 PAPER = {"model": "gev", "shape": 0.29, "loc_s": 0.200, "scale_s": 0.009,
          "low_s": 0.169, "high_s": 0.300}
 
@@ -370,7 +373,6 @@ def test_trace_lookup_loop_and_hold(tiny_trace):
     assert seconds.transmit(2.0, 10) == [0.125] and seconds.min_delay_s == 0.125
 
 
-@needs_urban
 def test_trace_replays_the_urban_cicv5g_file():
     with URBAN.open() as f:
         rows = [(float(r["t_send_s"]), float(r["rtt_ms"])) for r in csv.DictReader(f)]
@@ -404,7 +406,7 @@ def test_trace_paths_resolve_and_missing_file_raises(tiny_trace, tmp_path, monke
                   np.random.default_rng(0))
 
 
-@needs_urban
+@needs_shared
 def test_shared_data_path_relative_to_repository(monkeypatch):
     monkeypatch.delenv("SRPT_SHARED_DATA", raising=False)
     monkeypatch.chdir(Path(__file__).resolve().parents[1])
@@ -516,7 +518,6 @@ def test_presets_round_trip_and_are_read_only():
     assert lossy_up.loss.p == 0.01 and lossy_up.delay.value_s == 0.06
 
 
-@needs_urban
 def test_urban5g_example_lookahead():
     down, up = (LinkModel(c, np.random.default_rng(0)) for c in link_pair_config("urban5g"))
     assert down.min_delay_s == pytest.approx(0.1855) and up.min_delay_s == pytest.approx(0.0155)
