@@ -281,3 +281,37 @@ def test_cli_experiment_paper_reports_what_the_sweep_ran(runs, tmp_path, monkeyp
     info = json.loads((out / "experiment.json").read_text())
     assert (info["points"], info["ok"], info["failed"], info["workers"]) == (4, 3, 1, 2)
     assert info["wall_time_s"] >= 0
+
+
+def _claim_row(mode, ns, delay, seed, b):
+    return {"mode": mode, "noise_set": ns, "delay": delay, "seed": seed, "completed": True,
+            "A_dy_max_m": 0.2, "A_v_mean_mps": 6.0, "B_dy_max_m": b, "B_v_mean_mps": 6.0}
+
+
+def _verdict(text, claim):
+    return _row(text, claim)[-1]
+
+
+def test_hardly_changes_claims_share_one_criterion():
+    """Obs I (noise sets) and Obs III (delay) are judged alike: the largest change of a
+    region's max |ΔY| ≤ max(0.05 m, 2 × the seed-to-seed range of one configuration)."""
+    from tools.reports.paper import SAME_TOL_M, claims_markdown, seed_floor
+
+    obs1 = "Obs I: noise sets hardly change SRPT's ΔY (delay paper)"
+    obs3 = "Obs III: SRPT with delay ≈ SRPT without"
+    one = [_claim_row("srpt-actual", None, d, 1, 0.35) for d in ("none", "paper")] + \
+        [_claim_row("srpt-ekf", 4, d, 1, b) for d, b in (("none", 0.33), ("paper", 0.29))]
+    text = claims_markdown(one)
+    assert SAME_TOL_M == 0.05 and "one seed in these rows" in text
+    assert _verdict(text, obs1) == "does not hold"  # 0.06 m > 0.05 m
+    assert _verdict(text, obs3) == "holds"  # 0.04 m
+    # a configuration whose seeds alone range over 0.06 m: the tolerance is twice it
+    seeds = one + [_claim_row("srpt-actual", None, "paper", 2, 0.41),
+                   _claim_row("srpt-actual", None, "none", 2, 0.35),
+                   _claim_row("srpt-ekf", 4, "none", 2, 0.33),
+                   _claim_row("srpt-ekf", 4, "paper", 2, 0.29)]
+    assert seed_floor(seeds, ["A", "B"]) == pytest.approx(0.06)
+    text = claims_markdown(seeds)
+    assert "holds if ≤ 0.120 m = max(0.05 m, 2 × seed-to-seed range 0.060 m)" in text
+    assert _verdict(text, obs1) == "holds"  # seed means 0.38 against 0.29: 0.09 m
+    assert _verdict(text, obs3) == "holds"  # seed 2 of srpt-actual: 0.06 m

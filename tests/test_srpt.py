@@ -56,10 +56,11 @@ def out_dir(tmp_path_factory):
     return str(tmp_path_factory.mktemp("srpt"))
 
 
-def lap(out_dir, plant, mode="srpt-actual", delay="paper", overrides=(), seed=1):
+def lap(out_dir, plant, mode="srpt-actual", delay="paper", overrides=(), seed=1,
+        noise_set=None):
     """Run in-process on the virtual clock; (summary, trajectory as a structured array)."""
     cfg = load_config(None, list(overrides), mode=mode, delay=delay, transport="inprocess",
-                      seed=seed, out_dir=out_dir)
+                      seed=seed, out_dir=out_dir, noise_set=noise_set)
     s = runner.run(cfg, plant)
     traj = np.genfromtxt(Path(s["run_dir"]) / "vehicle_traj.csv", delimiter=",", names=True)
     return s, traj
@@ -216,6 +217,75 @@ def test_delay_hardly_changes_srpt(srpt_lap, out_dir, plant):
         other = prompt["regions"][name]
         assert row["dy_max_m"] == pytest.approx(other["dy_max_m"], abs=0.05), name
         assert row["dy_rms_m"] == pytest.approx(other["dy_rms_m"], abs=0.05), name
+
+
+@pytest.fixture(scope="module")
+def ekf_laps(out_dir, plant):
+    """srpt-ekf, seed 1: noise set 1 without and with the paper's delay, set 4 with it."""
+    return {(ns, d): lap(out_dir, plant, mode="srpt-ekf", delay=d, noise_set=ns)
+            for ns, d in ((1, "none"), (1, "paper"), (4, "paper"))}
+
+
+SAME_TOL_M = 0.05
+"""The "hardly changes" tolerance on a region's max |ΔY| (tools/reports/paper.py
+SAME_TOL_M, the issue-14 bound; above twice the seed-to-seed range, ≤ 0.015 m, seeds 1–5)."""
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "Observation I with the paper's delay: max |dY| in B is 0.353 (srpt-actual), 0.402 "
+    "(set 1), 0.251 m (set 4), spread 0.151 m; without delay 0.081 m (B). Not noise: over "
+    "seeds 1-5 one mode's max |dY| in B varies by <= 0.011 m (<= 0.015 m in any region), "
+    "the spread over the modes is 0.150-0.154 m on every seed. Mechanism: gainV 1.05 (sets "
+    "2-5) makes the EKF's V_x 3.5-3.9 % high in B, the NMPC holds the estimate at V_Ref, the "
+    "car drives 5.81-5.84 m/s in B against 6.00-6.05 (srpt-actual, set 1) and cuts the R8 "
+    "corner less; the 0.5 deg steer bias lowers B's max |dY| as much: set 4 (seed 1, delay) "
+    "0.251 m, without the gain 0.322 m at 6.01 m/s, without the bias 0.319 m, without the "
+    "tilt 0.263 m (diagnostic laps with one source removed, the model unchanged). Set 1 "
+    "with delay is 0.05 m above srpt-actual in B at the same speed: see the delay xfail"))
+def test_noise_sets_hardly_change_srpt_with_delay(srpt_lap, ekf_laps):
+    """Observation I: with the paper's delay, srpt-actual, noise set 1 and noise set 4 give
+    the same region-wise max |ΔY| to within SAME_TOL_M."""
+    runs = [srpt_lap[0], ekf_laps[(1, "paper")][0], ekf_laps[(4, "paper")][0]]
+    for name in "ABCDEFGH":
+        v = [s["regions"][name]["dy_max_m"] for s in runs]
+        assert max(v) - min(v) <= SAME_TOL_M, name
+
+
+@pytest.mark.slow
+def test_the_speed_gain_makes_the_ekf_modes_slower_in_b(srpt_lap, ekf_laps, track):
+    """What Observation I's miss is (issue 14): the 1.05 wheel-speed gain of set 4 makes the
+    EKF over-estimate V_x, so the NMPC, holding the estimate at V_Ref, drives the car slower
+    through the R8 corner B and it cuts the corner less. Measured (seed 1, paper delay): EKF
+    V_x / V_x 1.038 on average in B (set 1: 1.001); mean speed in B 5.82 against 6.03 m/s
+    (srpt-actual); max |ΔY| in B 0.251 against 0.353 m (with the gain removed from set 4
+    in a diagnostic lap: 6.01 m/s and 0.322 m; the steer bias accounts for as much again)."""
+    s_act, traj_act = srpt_lap
+    s4, traj4 = ekf_laps[(4, "paper")]
+    s1, traj1 = ekf_laps[(1, "paper")]
+    b4, b1 = region_mask(track, traj4, "B"), region_mask(track, traj1, "B")
+    assert 1.03 <= np.mean(traj4["est_speed_mps"][b4] / traj4["speed_mps"][b4]) <= 1.05
+    assert abs(np.mean(traj1["est_speed_mps"][b1] / traj1["speed_mps"][b1]) - 1.0) < 0.005
+    assert s4["regions"]["B"]["v_mean_mps"] < 0.975 * s_act["regions"]["B"]["v_mean_mps"]
+    assert s4["regions"]["B"]["dy_max_m"] < s_act["regions"]["B"]["dy_max_m"] - 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "Observation III, second half, on the EKF: noise set 1, seed 1, max |dY| with the "
+    "paper's delay - without: B +0.051, D +0.059 m (0.349 -> 0.408). Not noise: seeds 1-5 "
+    "give +0.049..+0.059 m in D for set 1 and +0.058..+0.088 m for sets 2-5 (the largest, "
+    "set 5), the seed range of one mode's max |dY| in D is <= 0.015 m; srpt-actual changes "
+    "by -0.007..+0.007 m in D (<= 0.023 m anywhere). So the delay adds ~0.05-0.09 m in D "
+    "only when the car runs on its estimate; the EKF's 0.3 s window error dy in D is "
+    "0.040-0.062 m (sets 1-5), the same size, a candidate cause not yet shown"))
+def test_delay_hardly_changes_srpt_on_the_ekf(ekf_laps):
+    """Observation III, second half, srpt-ekf noise set 1: with the paper's delay ≈ without
+    (region-wise max |ΔY| within SAME_TOL_M)."""
+    delayed, prompt = ekf_laps[(1, "paper")][0], ekf_laps[(1, "none")][0]
+    for name in "ABCDEFGH":
+        assert delayed["regions"][name]["dy_max_m"] == pytest.approx(
+            prompt["regions"][name]["dy_max_m"], abs=SAME_TOL_M), name
 
 
 # --- 2. a reachable pose is reached --------------------------------------------------------

@@ -288,9 +288,49 @@ def _vals(rows, key):
     return [float(x) for x in v if isinstance(x, int | float) and math.isfinite(x)]
 
 
+SAME_TOL_M = 0.05
+"""Tolerance of the paper's "hardly changes" claims (Obs I: noise sets; Obs III: delay) on a
+region's max |ΔY|, m: the issue-14 bound. One criterion for every claim of that kind: the
+change must be ≤ max(SAME_TOL_M, 2 × the seed-to-seed range of one configuration): two
+configurations each varying over that range by seed alone can differ by twice it, so a
+change the seeds alone produce never fails it (the range is known only when the rows hold
+two or more seeds of a configuration; with one seed the tolerance is SAME_TOL_M)."""
+
+
+def _case(r) -> tuple:
+    return (r["mode"], r.get("noise_set"), r["delay"])
+
+
+def seed_floor(rows: list[dict], regions: list[str]) -> float:
+    """The largest range over seeds of one configuration's (mode, noise set, delay) max |ΔY|
+    in one region, m; NaN when no configuration has two seeds in ``rows``."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(_case(r), []).append(r)
+    ranges = [max(v) - min(v) for g in groups.values() if len(g) > 1 for k in regions
+              if len(v := _vals(g, f"{k}_dy_max_m")) > 1]
+    return max(ranges) if ranges else math.nan
+
+
+def _spread_of(rows: list[dict], region: str) -> float:
+    """Range over the configurations of their seed-mean max |ΔY| in ``region``, m."""
+    groups: dict[tuple, list[float]] = {}
+    for r in rows:
+        v = _vals([r], f"{region}_dy_max_m")
+        if v:
+            groups.setdefault(_case(r), []).append(v[0])
+    means = [sum(v) / len(v) for v in groups.values()]
+    return max(means) - min(means) if means else math.nan
+
+
 def claims_markdown(rows: list[dict], k1_sweep: str | Path | None = None) -> str:
     """``## Paper claims against ours``: each claim, our number, a verdict (from the rows of
-    :func:`tools.experiment.result_row`, seed by seed as given)."""
+    :func:`tools.experiment.result_row`, seed by seed as given).
+
+    The "hardly changes" claims (Obs I across the SRPT modes, per delay, on the seed means
+    of each mode; Obs III delay against none, seed by seed) share one criterion, stated in
+    the row: the largest change of a region's max |ΔY| ≤ max(:data:`SAME_TOL_M`, 2 × the
+    seed-to-seed range, :func:`seed_floor`)."""
     def rng(v, d=3):
         return "–" if not v else (f"{v[0]:.{d}f}" if len(v) == 1 else
                                   f"{min(v):.{d}f}–{max(v):.{d}f}")
@@ -303,15 +343,19 @@ def claims_markdown(rows: list[dict], k1_sweep: str | Path | None = None) -> str
         out.append(f"| {claim} | {ours} | {verdict} |")
 
     srpt = [r for r in rows if r["mode"] in ("srpt-actual", "srpt-ekf")]
-    regions = [k[:-len("_dy_max_m")] for k in rows[0] if k.endswith("_dy_max_m")] if rows else []
+    regions = [k[:-len("_v_mean_mps")] for k in rows[0] if k.endswith("_v_mean_mps")] \
+        if rows else []
+    floor = seed_floor(srpt, regions)
+    tol = max(SAME_TOL_M, 2.0 * floor) if math.isfinite(floor) else SAME_TOL_M
+    crit = (f"holds if ≤ {tol:.3f} m = max({SAME_TOL_M} m, 2 × seed-to-seed range "
+            + (f"{floor:.3f} m)" if math.isfinite(floor) else "– one seed in these rows)"))
     for d in ("none", "paper"):
         sel = _rows(srpt, delay=d)
         if sel:
-            spread = max((max(_vals(sel, f"{g}_dy_max_m")) - min(_vals(sel, f"{g}_dy_max_m"))
-                          for g in regions if _vals(sel, f"{g}_dy_max_m")), default=math.nan)
+            worst = max(((_spread_of(sel, g), g) for g in regions), default=(math.nan, "–"))
             add(f"Obs I: noise sets hardly change SRPT's ΔY (delay {d})",
-                f"largest spread of max abs(ΔY) over the SRPT modes in a region: {spread:.3f} m",
-                spread <= 0.1)
+                f"largest spread of max abs(ΔY) over the SRPT modes in a region: {worst[0]:.3f} m "
+                f"({worst[1]}); {crit}", worst[0] <= tol)
     lad_d, act_d = _rows(rows, "lad", "paper"), _rows(rows, "srpt-actual", "paper")
     add("the look-ahead driver completes the delayed lap (Fig. 11, bars in every region)",
         ", ".join(f"seed {r.get('seed', '?')}: {'completed' if r['completed'] else 'left the road'}"
@@ -336,14 +380,18 @@ def claims_markdown(rows: list[dict], k1_sweep: str | Path | None = None) -> str
     if sn and sp:
         diffs = []
         for r in sp:
-            twin = [q for q in sn if q["mode"] == r["mode"] and q["noise_set"] == r["noise_set"]]
+            twin = [q for q in sn if (q["mode"], q["noise_set"], q.get("seed")) ==
+                    (r["mode"], r["noise_set"], r.get("seed"))]
             if twin:
-                diffs += [abs(r[f"{g}_dy_max_m"] - twin[0][f"{g}_dy_max_m"]) for g in regions
-                          if isinstance(r.get(f"{g}_dy_max_m"), float)
-                          and isinstance(twin[0].get(f"{g}_dy_max_m"), float)]
-        add("Obs III: SRPT with delay ≈ SRPT without", f"largest change of a region's max "
-            f"abs(ΔY): {max(diffs):.3f} m" if diffs else "–",
-            max(diffs) <= 0.05 if diffs else None)
+                diffs += [(abs(r[f"{g}_dy_max_m"] - twin[0][f"{g}_dy_max_m"]), g, _name(
+                    r["mode"], r["noise_set"])) for g in regions
+                    if isinstance(r.get(f"{g}_dy_max_m"), float)
+                    and isinstance(twin[0].get(f"{g}_dy_max_m"), float)]
+        worst = max(diffs, default=None)
+        add("Obs III: SRPT with delay ≈ SRPT without",
+            f"largest change of a region's max abs(ΔY): {worst[0]:.3f} m ({worst[2]}, "
+            f"{worst[1]}); {crit}" if worst else "–",
+            worst[0] <= tol if worst else None)
     hv = _vals(_rows(rows, "srpt-actual"), "H_v_mean_mps")
     if hv:
         add("speed modulation, especially in H (Fig. 13)",
