@@ -22,7 +22,6 @@ queries on ``srpt/<run>/netem/stats`` (JSON), and ends when both directions have
 from __future__ import annotations
 
 import heapq
-import json
 import math
 import threading
 import time
@@ -30,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import keys
+from common import jsonio, keys
 from common.clock import RunClock, WallClock
 from common.messages import Clock, DecodeError, Delivery, decode, encode
 from common.runtime import Endpoint
@@ -101,7 +100,7 @@ class ProxyNode(Endpoint):
             self._handles.append(self.transport.subscribe(
                 key, lambda k, p, d=d: self.on_sample(d, k, p)))
         self._handles.append(self.transport.serve(keys.netem_stats(self.run_id),
-                                                  lambda: json.dumps(self.stats()).encode()))
+                                                  lambda: jsonio.dumps(self.stats()).encode()))
         self._handles.append(self.transport.watch_alive(keys.alive(self.run_id), self._relay))
         if not self._by_stamp:
             self._scheduler = threading.Thread(target=self._run_scheduler, daemon=True,

@@ -18,11 +18,10 @@ virtual-clock run independent of how far the node runs past the vehicle's end.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
-from common import keys
+from common import jsonio, keys
 from common.clock import make_clock
 from common.config import RunConfig
 from common.lookahead import LookaheadParams, lookahead_steer
@@ -141,4 +140,4 @@ class OperatorNode(Node):
         super().finish()
         if self.out_dir:
             (self.out_dir / "operator_result.json").write_text(
-                json.dumps(self.result(), indent=2) + "\n")
+                jsonio.dumps(self.result(), indent=2) + "\n")

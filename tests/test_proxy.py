@@ -363,8 +363,7 @@ def test_stats_are_queryable_as_json():
     (empty,) = q.query(keys.netem_stats(RUN))
     s0 = json.loads(empty)
     assert s0["downlink"]["sent"] == 0
-    p50 = s0["downlink"]["delay_s"]["p50"]  # no delay statistics before traffic:
-    assert p50 is None or math.isnan(p50)  # null (strict JSON) or NaN (WIRE_FORMAT.md)
+    assert s0["downlink"]["delay_s"]["p50"] is None  # no statistics before traffic: null
     for i in range(30):
         h.send(keys.DOWN, state(i, i * STATE_PERIOD_US))
     for i in range(12):

@@ -14,6 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
+from common import jsonio
 from tools.cli_common import add_config_args
 
 
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
         viz = VizOptions(spawn=args.viewer, save=args.rrd, connect=tuple(args.viz_connect))
     summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None)
-    text = json.dumps(summary, indent=2)
+    text = jsonio.dumps(summary, indent=2)
     if args.summary:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
         args.summary.write_text(text + "\n")

@@ -26,6 +26,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from common import jsonio
 from common.config import RunConfig, to_toml
 
 if TYPE_CHECKING:
@@ -108,7 +109,7 @@ def make_operator(cfg: RunConfig, transport, run_dir: Path | None, track: Track 
 
 def write_json(path: Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+    tmp.write_text(jsonio.dumps(data, indent=2) + "\n")
     os.replace(tmp, path)
 
 
@@ -303,6 +304,7 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
         "run_id": cfg.run_id,
         "run_dir": str(run_dir),
     }
+    summary = jsonio.finite_or_none(summary)  # the same dict in-process and from files
     write_json(run_dir / "summary.json", summary)
     return summary
 

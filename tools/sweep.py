@@ -67,6 +67,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+from common import jsonio
 from common.config import toml_dumps
 from tools.sweep_spec import (
     Point,
@@ -257,9 +258,7 @@ class ResultStore:
         self._last_tables = 0.0
 
     def append(self, row: dict) -> None:
-        row = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-               for k, v in row.items()}  # strict JSON: no NaN or Infinity
-        line = json.dumps(row, allow_nan=False, default=str) + "\n"
+        line = jsonio.dumps(row, default=str) + "\n"
         fd = os.open(self.jsonl, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
             os.write(fd, line.encode())

@@ -15,13 +15,12 @@ own the physics, :mod:`vehicle_side.stack`):
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
-from common import keys
+from common import jsonio, keys
 from common.clock import make_clock
 from common.config import RunConfig
 from common.messages import ReferencePose, SteerCommand, VehicleState
@@ -147,4 +146,4 @@ class VehicleNode(Node):
         self.summary = self.result()
         if self.out_dir:  # for a launcher in another process (tools.runner.summarize)
             (self.out_dir / "vehicle_result.json").write_text(
-                json.dumps(self.summary, indent=2) + "\n")
+                jsonio.dumps(self.summary, indent=2) + "\n")
