@@ -22,7 +22,7 @@ from common.runtime import read_log
 from common.track import Track
 from tools import runner
 from vehicle_side.nmpc import KKT_TOL, NMPC_RATE_HZ, Nmpc, NmpcParams, NmpcState, kkt_check
-from vehicle_side.plant import Plant, S, Y, initial_state, rate_input, uniform_env
+from vehicle_side.plant import S, Y, initial_state, rate_input, uniform_env
 from vehicle_side.recorder import TRAJ_COLUMNS
 
 V_REF = 22 / 3.6
@@ -41,16 +41,6 @@ DT_NMPC = 1.0 / NMPC_RATE_HZ
 
 
 # --- fixtures ------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def plant():
-    return Plant()
-
-
-@pytest.fixture(scope="module")
-def nmpc(plant):
-    return Nmpc(plant.params, NmpcParams())
-
-
 @pytest.fixture(scope="module")
 def out_dir(tmp_path_factory):
     return str(tmp_path_factory.mktemp("srpt"))

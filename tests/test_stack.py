@@ -28,20 +28,9 @@ from vehicle_side import stack as stack_mod
 from vehicle_side.actuator import SpeedHold
 from vehicle_side.nmpc import NS, Nmpc, NmpcParams
 from vehicle_side.params import VehicleParams
-from vehicle_side.plant import Plant
 from vehicle_side.stack import Estimate, VehicleStack, nmpc_start
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def plant():
-    return Plant()
-
-
-@pytest.fixture(scope="module")
-def nmpc(plant):
-    return Nmpc(plant.params, NmpcParams())
 
 
 def imported_modules(path: Path) -> set[str]:
