@@ -64,7 +64,11 @@ class Pose2:
     yaw_rad: float
 
     def __post_init__(self) -> None:
-        for name in ("x_m", "y_m", "yaw_rad"):
+        x, y, yaw = self.x_m, self.y_m, self.yaw_rad
+        if (type(x) is float and type(y) is float and type(yaw) is float
+                and x - x + y - y + yaw - yaw == 0.0):  # all plain floats, none inf or NaN
+            return
+        for name in ("x_m", "y_m", "yaw_rad"):  # convert, or name what is wrong
             v = getattr(self, name)
             if type(v) is not float:  # store plain floats (not numpy scalars, not ints)
                 if isinstance(v, bool) or not isinstance(

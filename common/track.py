@@ -30,6 +30,11 @@ import numpy as np
 
 from common import projection as _pj
 
+try:  # numpy's compiled interpolation: what np.interp calls after checking its arguments
+    from numpy._core.multiarray import interp as _interp
+except ImportError:  # numpy < 2
+    _interp = np.interp
+
 SAMPLE_STEP_M = 0.1  #: largest spacing of the stored centre-line samples, m
 FINE_PER_SAMPLE = 10  #: integration steps per sample interval (0.01 m steps)
 MU_MAX = 1.5  #: largest accepted road friction coefficient, -
@@ -463,12 +468,13 @@ class Track:
     def pose_at(self, s_m):
         """(x_m, y_m, heading_rad, curvature_1pm) at arc length s, clipped to [0, length].
 
-        Linear interpolation of the samples (``np.interp``); arrays in, arrays out, and a
-        scalar in, floats out.
+        Linear interpolation of the samples (``np.interp``'s compiled function, called
+        directly: the sample columns are known to be real arrays); arrays in, arrays out,
+        and a scalar in, floats out.
         """
         s, *cols = self._interp
-        pose = tuple(np.interp(s_m, s, a) for a in cols)
-        return tuple(float(v) for v in pose) if np.ndim(s_m) == 0 else pose
+        pose = [_interp(s_m, s, a) for a in cols]
+        return tuple(pose) if isinstance(pose[0], np.ndarray) else tuple(map(float, pose))
 
     def region_index(self, s_m) -> np.ndarray:
         """Index into ``regions`` for each s; -1 outside [0, length]."""
@@ -507,7 +513,7 @@ class Track:
         if self._local is None:  # the compiled function is shared by all tracks
             object.__setattr__(self, "_local", Locator(self, _pj.local_function(
                 LOCAL_WINDOW, LOCAL_MAX_DIST_M), windowed=True))
-        return self.projection_of(self._local(x_m, y_m, hint))
+        return self._local(x_m, y_m, hint)
 
     def projection_of(self, out: list[float]) -> Projection:
         """The :class:`Projection` of a foot-point function's output (layout ``Out``)."""
@@ -579,8 +585,9 @@ class Locator:
     ``(q_x, q_y, h, forced, *extra)`` whose window comes from :meth:`Track.window_expr`
     (the caller sets the extra entries in ``params`` before the call); its first output
     follows the layout :class:`common.projection.Out`. When the local search reports
-    failure it calls again with the global nearest sample (:meth:`Track.nearest_sample`). Holds the
-    function's buffers: not for concurrent use from several threads.
+    failure it calls again with the global nearest sample (:meth:`Track.nearest_sample`), and
+    returns the :class:`Projection` of the first output. Holds the function's buffers: not
+    for concurrent use from several threads.
     """
 
     def __init__(self, track: Track, fun, windowed: bool = False):
@@ -597,6 +604,7 @@ class Locator:
         for i, o in enumerate(self.outputs):
             self._buf.set_res(i, memoryview(o))
         self._out = self.outputs[0]
+        self._projection_of = track.projection_of
         if windowed:
             self._rows = _pj.window_rows(LOCAL_WINDOW) * _pj.ROW
             self._win = np.zeros(self._rows)
@@ -605,26 +613,27 @@ class Locator:
             self._buf.set_arg(2, memoryview(self._n_in))
             self._buf_eval, self._eval = self._eval, self._eval_windowed
 
-    def __call__(self, x_m: float, y_m: float, hint: int | None = None) -> list[float]:
-        """The first output as a list of floats (the others stay in ``outputs``)."""
-        if not (math.isfinite(x_m) and math.isfinite(y_m)):
-            raise ValueError(f"project: non-finite point ({x_m}, {y_m})")
+    def __call__(self, x_m: float, y_m: float, hint: int | None = None) -> Projection:
+        """The :class:`Projection` of the first output (the others stay in ``outputs``).
+
+        A non-finite point fails the local search (its distances are not ≤ the reach), so
+        it is rejected on the way to the global search, off the common path."""
         p = self.params
         p[0] = x_m
         p[1] = y_m
-        if hint is None:
-            p[2] = self._global(x_m, y_m)
-            p[3] = 1.0
-        else:
+        if hint is not None:
             h = int(hint)
-            p[2] = (h if h < self._last else self._last) if h > 0 else 0
+            p[2] = h if 0 <= h <= self._last else (0 if h < 0 else self._last)
             p[3] = 0.0
-        self._eval()
-        if not self._out[0]:  # Out.OK: the local search failed, search globally
-            p[2] = self._global(x_m, y_m)
-            p[3] = 1.0
             self._eval()
-        return self._out.tolist()
+            if self._out[0]:  # Out.OK: found near the hint
+                return self._projection_of(self._out.tolist())
+        if not (math.isfinite(x_m) and math.isfinite(y_m)):
+            raise ValueError(f"project: non-finite point ({x_m}, {y_m})")
+        p[2] = self._global(x_m, y_m)
+        p[3] = 1.0
+        self._eval()
+        return self._projection_of(self._out.tolist())
 
     def _global(self, x_m: float, y_m: float) -> int:
         return int(self.track.nearest_sample(x_m, y_m)[0])

@@ -203,6 +203,11 @@ def access_control(run_id: str, role: str) -> dict[str, Any]:
 
 
 # --- the session -------------------------------------------------------------------------
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+"""Zenoh's ``connect/retry`` for every session: first retry after 50 ms, then doubling up
+to 1 s (Zenoh's defaults: 1 s up to 4 s)."""
+
+
 def session_json5(mode: str = "peer", listen: tuple[str, ...] = (),
                   connect: tuple[str, ...] = (), multicast_scouting: bool = False,
                   gossip_scouting: bool = False, tls: TlsFiles | None = None,
@@ -221,6 +226,9 @@ def session_json5(mode: str = "peer", listen: tuple[str, ...] = (),
         "connect/endpoints": list(connect),
         "scouting/multicast/enabled": multicast_scouting,
         "scouting/gossip/enabled": gossip_scouting,
+        # a connect that fails because the listener is not up yet (the three node processes
+        # start at once) is retried after 50 ms, not Zenoh's default 1 s
+        "connect/retry": dict(CONNECT_RETRY),
     }
     if tls is not None:
         ca, cert, key = (str(Path(p).expanduser()) for p in (tls.ca, tls.cert, tls.key))

@@ -18,6 +18,12 @@ import zenoh
 from common.transport import AliveCallback, Callback, Handle, Transport
 from common.zenoh_security import PROXY, TlsFiles, access_control, session_json5
 
+NODES_NOT_WAITING_IN_OPEN = ("vehicle", "operator")
+"""Roles whose session opens with ``scouting/delay`` = 0: ``zenoh.open`` returns at once
+instead of waiting up to 0.5 s for its first connection when the proxy is not listening
+yet. They send nothing before their peers' liveliness tokens are seen
+(:func:`common.runtime.run_node`), so the node is built while the link comes up."""
+
 
 @dataclass(frozen=True)
 class ZenohConfig:
@@ -53,10 +59,13 @@ class ZenohConfig:
         tls = settings.tls_files(section)
         if tls is not None:
             tls.check(f"zenoh.{section}")
+        extra = dict(settings.json5)
+        if section in NODES_NOT_WAITING_IN_OPEN:
+            extra = {"scouting/delay": 0, **extra}
         return cls(mode=ep.mode, listen=ep.listen if listen is None else tuple(listen),
                    connect=ep.connect if connect is None else tuple(connect),
                    multicast_scouting=settings.multicast_scouting,
-                   gossip_scouting=settings.gossip_scouting, extra=dict(settings.json5),
+                   gossip_scouting=settings.gossip_scouting, extra=extra,
                    tls=tls, json5_file=settings.json5_file,
                    access_control=access_control(run_id, name) if settings.acl else None)
 

@@ -126,3 +126,13 @@ def test_environment_returns_a_fresh_vector():
     assert a is not b and not np.shares_memory(a, b)
     a2, _ = env_of(initial_state(6.0, 1.0, 0.0, 0.0))
     np.testing.assert_array_equal(a, a2)
+
+
+def test_environment_rejects_a_non_finite_position_with_and_without_hint():
+    env_of = RoadEnvironment(TRACK)
+    _, proj = env_of(initial_state(6.0, 1.0, 0.0, 0.0))
+    for hint in (None, proj.index):
+        with pytest.raises(ValueError, match="non-finite"):
+            env_of(initial_state(6.0, math.nan, 0.0, 0.0), hint)
+        with pytest.raises(ValueError, match="non-finite"):
+            env_of(initial_state(6.0, 1.0, math.inf, 0.0).tolist(), hint)

@@ -250,6 +250,9 @@ def test_projection_beyond_the_ends():
     assert TRACK.project(p.x_m, p.y_m, hint=10**6) == TRACK.project(p.x_m, p.y_m, hint=-5)
     with pytest.raises(ValueError, match="non-finite"):
         TRACK.project(math.nan, 0.0)
+    for bad in ((math.nan, 0.0), (0.0, math.inf), (-math.inf, 1.0)):  # near a hint too
+        with pytest.raises(ValueError, match="non-finite"):
+            TRACK.project(*bad, hint=100)
 
 
 def _doc(regions: str, segments: str, extra: str = "") -> dict:

@@ -94,4 +94,4 @@ class RoadEnvironment:
         else:
             px, py, self._yaw[_YAW_AT] = x[_XY_YAW].tolist()
         proj = self._locate(px, py, hint)
-        return self._env.copy(), self.track.projection_of(proj)
+        return self._env.copy(), proj
