@@ -46,7 +46,7 @@ def wrap_angle(a):
     The exact IEEE remainder (``math.remainder``), so angles already in (−π, π] come
     back bit-identical; −π maps to +π.
     """
-    if np.ndim(a) == 0:
+    if isinstance(a, float | int) or np.ndim(a) == 0:  # (a Python or numpy float, an int)
         return _wrap_one(float(a))
     return _wrap_each(np.asarray(a, dtype=float)).astype(float)
 

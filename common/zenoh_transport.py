@@ -81,6 +81,23 @@ class ZenohConfig:
         return cfg
 
 
+class _Publisher:
+    """A declared publisher, its lock, and whether a subscriber matches it now."""
+
+    def __init__(self, pub: zenoh.Publisher):
+        self.pub = pub
+        self.lock = threading.Lock()
+        self._listener = pub.declare_matching_listener(self._on_matching)
+        self.matching: bool = pub.matching_status.matching  # after the listener: no gap
+
+    def _on_matching(self, status) -> None:
+        self.matching = status.matching
+
+    def close(self) -> None:
+        self._listener.undeclare()
+        self.pub.undeclare()
+
+
 class ZenohTransport(Transport):
     """A node's Zenoh session."""
 
@@ -93,26 +110,38 @@ class ZenohTransport(Transport):
                                   f"connect {list(config.connect)}): {exc}") from None
         # per key: the publisher and a lock, so that close() never undeclares a publisher
         # while another thread (a liveliness or subscriber callback) is putting on it
-        self._publishers: dict[str, tuple[zenoh.Publisher, threading.Lock]] = {}
+        self._publishers: dict[str, _Publisher] = {}
         self._lock = threading.Lock()
         self._closed = False
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def _publisher(self, key: str) -> _Publisher | None:
         entry = self._publishers.get(key)
         if entry is None:
             with self._lock:
                 if self._closed:
-                    return
+                    return None
                 entry = self._publishers.get(key)
                 if entry is None:
-                    pub = self.session.declare_publisher(
+                    entry = self._publishers[key] = _Publisher(self.session.declare_publisher(
                         key, congestion_control=zenoh.CongestionControl.BLOCK,
-                        reliability=zenoh.Reliability.RELIABLE)
-                    entry = self._publishers[key] = (pub, threading.Lock())
-        pub, lock = entry
-        with lock:
+                        reliability=zenoh.Reliability.RELIABLE))
+        return entry
+
+    def publish(self, key: str, payload: bytes) -> None:
+        entry = self._publishers.get(key) or self._publisher(key)
+        if entry is None:
+            return
+        with entry.lock:
             if not self._closed:
-                pub.put(payload)
+                entry.pub.put(payload)
+
+    def has_subscribers(self, key: str) -> bool:
+        """Whether a subscriber anywhere matches ``key``: Zenoh's matching status of the
+        key's publisher, kept current by a matching listener (so that a node does not
+        build, encode and send telemetry nobody reads; a viewer that subscribes later
+        turns it on)."""
+        entry = self._publishers.get(key) or self._publisher(key)
+        return entry is not None and entry.matching
 
     def subscribe(self, key_expr: str, callback: Callback) -> Handle:
         def on_sample(sample):
@@ -150,7 +179,7 @@ class ZenohTransport(Transport):
         with self._lock:
             self._closed = True
             entries, self._publishers = list(self._publishers.values()), {}
-        for pub, lock in entries:
-            with lock:
-                pub.undeclare()
+        for entry in entries:
+            with entry.lock:
+                entry.close()
         self.session.close()

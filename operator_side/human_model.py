@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from common.pose import Pose2
 from common.track import Projection, Track
@@ -80,16 +81,17 @@ def lookahead_distance(speed_mps: float, round_trip_s: float, p: HumanModelParam
     not meant to reverse; a negative estimate must not put D behind C) and
     τ = max(round_trip_s, 0). Non-finite inputs raise ``ValueError`` naming the argument.
     """
-    for name, v in (("speed_mps", speed_mps), ("round_trip_s", round_trip_s)):
-        if not math.isfinite(v):
-            raise ValueError(f"lookahead_distance: {name} must be finite, got {v}")
+    if not (math.isfinite(speed_mps) and math.isfinite(round_trip_s)):
+        for name, v in (("speed_mps", speed_mps), ("round_trip_s", round_trip_s)):
+            if not math.isfinite(v):
+                raise ValueError(f"lookahead_distance: {name} must be finite, got {v}")
     v_x, tau = max(float(speed_mps), 0.0), max(float(round_trip_s), 0.0)
     return v_x * tau + max(v_x * p.horizon_s, p.l_front_m)
 
 
-@dataclass(frozen=True)
-class ReferenceDecision:
-    """One decision of the human model, with its intermediate points for logging/plots."""
+class ReferenceDecision(NamedTuple):
+    """One decision of the human model, with its intermediate points for logging/plots
+    (an immutable record)."""
 
     frame: str
     """``"global"`` or ``"relative"``: how ``pose`` is to be read (``ReferencePose.frame``)."""

@@ -413,3 +413,24 @@ def test_zenoh_close_undeclares_everything(zenoh_net):
         watch.close()
         if not closed:
             c.close()
+
+
+def test_zenoh_has_subscribers_follows_remote_subscriptions(zenoh_net):
+    """The hub's own subscription, then a client's behind the hub (as a viewer's behind the
+    proxy): a sample would reach it exactly while ``has_subscribers`` says so."""
+    a, hub = zenoh_net["a"], zenoh_net["hub"]
+    prefix = _prefix()
+    key = f"{prefix}/tel/x"
+    assert not a.has_subscribers(key)
+    viewer = ZenohTransport(ZenohConfig(mode="client", connect=(zenoh_net["endpoint"],)))
+    try:
+        for session in (hub, viewer):
+            got = []
+            sub = session.subscribe(f"{prefix}/**", lambda k, p, got=got: got.append(p))
+            wait_until(lambda: a.has_subscribers(key), what="a matching subscriber")
+            a.publish(key, b"x")
+            wait_until(lambda got=got: got == [b"x"], what="the sample")
+            sub.close()
+            wait_until(lambda: not a.has_subscribers(key), what="no matching subscriber")
+    finally:
+        viewer.close()

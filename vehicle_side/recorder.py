@@ -14,6 +14,7 @@ scores of the recorded lap come from :mod:`common.metrics` (:meth:`VehicleRecord
 from __future__ import annotations
 
 import csv
+from array import array
 from pathlib import Path
 
 import numpy as np
@@ -56,9 +57,9 @@ class VehicleRecorder:
     """Trajectory rows, the CSV file (``path``, or none) and the run's counters."""
 
     def __init__(self, path: Path | None, live: bool = False):
-        self._rows: list[tuple] = []
+        self._rows = array("d")  # the pending rows' values, row after row
         self._blocks: list[np.ndarray] = []
-        self._block_rows = LIVE_ROWS if live else BLOCK_ROWS
+        self._block_values = (LIVE_ROWS if live else BLOCK_ROWS) * len(TRAJ_COLUMNS)
         self._live = live
         self._file = None
         if path is not None:
@@ -82,8 +83,8 @@ class VehicleRecorder:
                xp[_SSTEER], yl[_YSTEER_RATE], yl[_YAY], out.accel, out.steer_cmd,
                out.proj.s_m, out.proj.dy_m, safe_stop, beta, yp[_YFYF], yp[_YFYR], *est)
         rows = self._rows
-        rows.append(row)
-        if len(rows) == self._block_rows:
+        rows.extend(row)  # as C doubles: no Python float kept alive per value and tick
+        if len(rows) == self._block_values:
             self._flush()
         cost = self.compute_s
         cost["track"] += out.track_s
@@ -101,9 +102,9 @@ class VehicleRecorder:
 
     def _flush(self) -> None:
         """The pending rows become a block (written at once when ``live``)."""
-        if self._rows:
-            self._blocks.append(np.array(self._rows, dtype=float).reshape(-1, len(TRAJ_COLUMNS)))
-            self._rows = []
+        if self._rows:  # the block is a view of the values' buffer; new rows go to a new one
+            self._blocks.append(np.frombuffer(self._rows).reshape(-1, len(TRAJ_COLUMNS)))
+            self._rows = array("d")
             if self._live:
                 self._write(self._blocks[-1:])
 
