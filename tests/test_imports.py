@@ -163,3 +163,23 @@ def test_building_and_projecting_on_the_track_needs_no_scipy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=ROOT).stdout
     assert out.strip() == ""
+
+
+def test_the_launcher_starts_the_node_processes_before_heavy_imports(tmp_path):
+    """``srpt run`` over Zenoh spawns its three node processes before it imports numpy,
+    casadi or zenoh (the report's table is formatted after the run), so their start-up is
+    not delayed by imports the launcher does not need."""
+    code = ("import subprocess, sys, tools.cli\n"
+            "class Spawned(Exception): pass\n"
+            "def popen(*a, **k):\n"
+            "    print(' '.join(m for m in ('numpy', 'casadi', 'zenoh', 'scipy') "
+            "if m in sys.modules) or 'none')\n"
+            "    raise Spawned\n"
+            "subprocess.Popen = popen\n"
+            "try:\n"
+            f"    tools.cli.main(['run', '--transport', 'zenoh', '--out-dir', {str(tmp_path)!r}])\n"
+            "except Spawned:\n"
+            "    pass\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT).stdout
+    assert out.strip() == "none"

@@ -53,7 +53,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from common.config import load_config
-    from common.metrics import format_region_table
     from tools import runner
 
     cfg = load_config(args.config, args.overrides, mode=args.mode, delay=args.delay,
@@ -66,6 +65,8 @@ def run(args: argparse.Namespace) -> int:
 
         viz = VizOptions(spawn=args.viewer, save=args.rrd, connect=tuple(args.viz_connect))
     summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None)
+    from common.metrics import format_region_table  # numpy: after the node processes started
+
     text = jsonio.dumps(summary, indent=2)
     if args.summary:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
