@@ -27,7 +27,7 @@ from common.config import RunConfig
 from common.lookahead import LookaheadParams, lookahead_steer
 from common.messages import ReferencePose, SteerCommand, VehicleState
 from common.pose import Pose2
-from common.runtime import Delivered, Node
+from common.runtime import NEVER, Delivered, Node
 from common.track import Track
 from common.transport import Transport
 from operator_side.human_model import (
@@ -75,6 +75,32 @@ class OperatorNode(Node):
             if self.inbox.final and not self.inbox.pending:
                 return None
         return round(self._k * self.period_us)
+
+    def next_send_us(self, direction: str) -> int:
+        """The operator's promise (virtual clock, :mod:`common.sync`): it sends only at a
+        tick that took a state newer than its last decision, so not before the first tick
+        after the earliest time such a state can be due — a newer state already pending,
+        else the downlink's horizon (every delivery due before it is known; one due at t
+        is taken at the first tick after t). A promise beyond the next tick lets the
+        vehicle run further ahead before it waits, and spares the clocks of the ticks
+        without a decision."""
+        nxt = self.next_tick_us()
+        if nxt is None:
+            return NEVER
+        if not self.clock.conservative or self.paced():
+            return nxt
+        with self.wake:
+            newest = None if self.newest is None else self.newest.msg.t_send_us
+            due = self.inbox.horizon_us
+            for d in self.inbox.pending:
+                if d.t_deliver_us < due and (newest is None or d.msg.t_send_us > newest):
+                    due = d.t_deliver_us
+        if due >= NEVER:
+            return NEVER
+        k = max(self._k, int(due // self.period_us))
+        while round(k * self.period_us) <= due:
+            k += 1
+        return round(k * self.period_us)
 
     def catch_up(self, t_us: int) -> None:
         """Joining a wall-clock run late (a restarted operator): start at the next tick."""

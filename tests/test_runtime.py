@@ -447,3 +447,25 @@ def test_the_runtime_knows_no_node_names():
     # (seq 0 is the first promise, a clock) each message taken at the tick after its stamp
     assert a.got == [1, 2, 3, 4] and b.got == [1, 2, 3, 4]
     assert a.inbox.depends_on == ("beta", "mid") and a.clock_stats()["overruns"] == 0
+
+
+@pytest.mark.parametrize("mode", ["lad", "srpt-actual"])
+def test_the_operator_keeps_its_promises_and_sends_few_clocks(tmp_path, mode):
+    """The operator promises its next decision, not its next tick (it decides only on a
+    newer state): every data message comes at or after the promise of the message before
+    it, and clocks are rare (a promise of the next tick would need one per tick
+    without a decision: ~550 a lap for ~1650 references). A clock may go out any time."""
+    s = runner.run(load_config(None, SHORT, mode=mode, transport="inprocess", delay="paper",
+                               seed=1, out_dir=str(tmp_path)))
+    decoder = msgspec.msgpack.Decoder()
+    up = [decoder.decode(p) for _, d, k, p in read_log(Path(s["run_dir"]) / "operator.log")
+          if d == "tx" and "/up/" in k]
+    clocks = [m for m in up if m["type"] == "clock"]
+    data = len(up) - len(clocks)
+    assert data > 200
+    promised = 0
+    for m in up:
+        if m["type"] != "clock":  # data comes no earlier than the last promise said
+            assert m["t_send_us"] >= promised, (promised, m)
+        promised = m["next_send_us"]
+    assert len(clocks) < data / 10
