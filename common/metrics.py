@@ -44,9 +44,15 @@ def format_region_table(table: dict[str, dict[str, float]]) -> str:
     """The region table as aligned text, one row per region."""
     lines = [f"{'region':<7}{'max|dY| m':>11}{'RMS dY m':>10}{'v mean m/s':>12}"]
     for name, row in table.items():
-        lines.append(f"{name:<7}{row['dy_max_m']:>11.3f}{row['dy_rms_m']:>10.3f}"
-                     f"{row['v_mean_mps']:>12.2f}")
+        lines.append(f"{name:<7}{_num(row['dy_max_m'], 11, 3)}{_num(row['dy_rms_m'], 10, 3)}"
+                     f"{_num(row['v_mean_mps'], 12, 2)}")
     return "\n".join(lines)
+
+
+def _num(v: float | None, width: int, digits: int) -> str:
+    """``v`` right-aligned, or "-" for a region not reached (NaN, or null in JSON)."""
+    ok = v is not None and math.isfinite(v)
+    return f"{v:>{width}.{digits}f}" if ok else f"{'-':>{width}}"
 
 
 def window_errors(x_m, y_m, yaw_rad, est_x_m, est_y_m, est_yaw_rad, lag: int

@@ -615,11 +615,12 @@ def run_node(node: Node, timeout_s: float = 20.0, stop: threading.Event | None =
     node.finish()
 
 
-def run_virtual_inprocess(nodes: list[Node]) -> None:
+def run_virtual_inprocess(nodes: list[Node], stop: threading.Event | None = None) -> None:
     """Run nodes sharing one in-memory bus to their ends, cooperatively, in this thread.
 
     Deterministic: the in-memory transport delivers synchronously, and a node ticks only
-    when :meth:`Node.ready`; the node order of the round-robin does not matter.
+    when :meth:`Node.ready`; the node order of the round-robin does not matter. ``stop``
+    set: return between two rounds, the nodes not finished.
     """
     for n in nodes:
         n.start()
@@ -630,6 +631,8 @@ def run_virtual_inprocess(nodes: list[Node]) -> None:
         n.announce()
     active = list(nodes)
     while active:
+        if stop is not None and stop.is_set():
+            return
         progressed = False
         for n in list(active):
             t = n.next_tick_us()

@@ -9,7 +9,9 @@ virtual-clock synchronisation relies on nothing being dropped below the proxy.
 from __future__ import annotations
 
 import json
+import re
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -72,6 +74,29 @@ class ZenohConfig:
         return cfg
 
 
+_RUST_SITE = re.compile(r"\s+at \S+\.rs:\d+\.?")
+_IN_USE = re.compile(r"bound to (\S+?):? \[.*Address already in use", re.S)
+_NOT_LOCAL = re.compile(r"bound to (\S+?):? \[.*Cannot assign requested address", re.S)
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error's message without the Rust source locations it carries."""
+    return _RUST_SITE.sub("", str(exc)).strip()
+
+
+def open_error(config: ZenohConfig, exc: BaseException) -> ConnectionError:
+    """One line for a session that would not open, naming the endpoint when Zenoh says
+    which one (a port in use, an address not of this host) and the session's otherwise."""
+    text = zenoh_error_text(exc)
+    for pattern, what in ((_IN_USE, "is in use (another process listens there)"),
+                          (_NOT_LOCAL, "is not an address of this host")):
+        m = pattern.search(text)
+        if m:
+            return ConnectionError(f"cannot listen on {m.group(1)}: it {what}")
+    return ConnectionError(f"zenoh {config.mode} session (listen {list(config.listen)}, "
+                           f"connect {list(config.connect)}): {text}")
+
+
 class ZenohTransport(Transport):
     """A node's Zenoh session."""
 
@@ -79,14 +104,35 @@ class ZenohTransport(Transport):
         self.config = config
         try:
             self.session = zenoh.open(config.to_zenoh())
-        except zenoh.ZError as exc:  # name the session: the Rust message often does not
-            raise ConnectionError(f"zenoh {config.mode} session (listen {list(config.listen)}, "
-                                  f"connect {list(config.connect)}): {exc}") from None
+        except zenoh.ZError as exc:  # name the endpoint: the Rust message often does not
+            raise open_error(config, exc) from None
         # per key: the publisher and a lock, so that close() never undeclares a publisher
         # while another thread (a liveliness or subscriber callback) is putting on it
         self._publishers: dict[str, tuple[zenoh.Publisher, threading.Lock]] = {}
         self._lock = threading.Lock()
         self._closed = False
+
+    def connected(self) -> bool:
+        """Whether the session has a link to another Zenoh peer or router now."""
+        info = self.session.info
+        return bool(info.peers_zid() or info.routers_zid())
+
+    def wait_connected(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
+        """Wait until the session reaches one of its ``connect`` endpoints (Zenoh retries
+        them in the background); at once without any. ConnectionError naming them after
+        ``timeout_s``; False if ``stop`` was set meanwhile."""
+        if not self.config.connect:
+            return True
+        deadline = time.monotonic() + timeout_s
+        while not self.connected():
+            if stop is not None and stop.is_set():
+                return False
+            if time.monotonic() > deadline:
+                eps = ", ".join(self.config.connect)
+                raise ConnectionError(f"nothing answered at {eps} in {timeout_s:g} s "
+                                      "(is the proxy running and listening there?)")
+            time.sleep(0.05)
+        return True
 
     def publish(self, key: str, payload: bytes) -> None:
         entry = self._publishers.get(key)

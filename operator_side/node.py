@@ -14,6 +14,10 @@ The node decides when a newer vehicle state (by send time) has arrived since its
 tick, as an operator reacts to a new video frame; ticks without one send nothing. (With
 30 Hz on both sides almost every tick has one.) This also makes the uplink traffic of a
 virtual-clock run independent of how far the node runs past the vehicle's end.
+
+The node ends when the vehicle's stream ends (its final clock), or
+:data:`common.lifecycle.END_AFTER_LOSS_S` after the vehicle disappeared (killed, or its
+host gone) and did not come back.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from pathlib import Path
 from common import jsonio, keys
 from common.clock import make_clock
 from common.config import RunConfig
+from common.lifecycle import PeerLoss
 from common.lookahead import LookaheadParams, lookahead_steer
 from common.messages import ReferencePose, SteerCommand, VehicleState
 from common.pose import Pose2
@@ -69,12 +74,19 @@ class OperatorNode(Node):
         self.processed = 0
         self.stale = 0
         self.decisions = 0
+        self.vehicle_loss = PeerLoss("vehicle")
 
     def next_tick_us(self) -> int | None:
         with self.wake:
             if self.inbox.final and not self.inbox.pending:
                 return None
+        if self.vehicle_loss.expired():  # nothing more will come: end the run here
+            return None
         return round(self._k * self.period_us)
+
+    def _peer_change(self, node: str, alive: bool) -> None:
+        super()._peer_change(node, alive)
+        self.vehicle_loss.on_change(node, alive)
 
     def catch_up(self, t_us: int) -> None:
         """Joining a wall-clock run late (a restarted operator): start at the next tick."""
@@ -137,6 +149,8 @@ class OperatorNode(Node):
                 "events": [list(e) for e in self.events], "clock_stats": self.clock_stats()}
 
     def finish(self) -> None:
+        if self.vehicle_loss.expired():
+            self.event("info", "the vehicle disappeared; the operator ends")
         super().finish()
         if self.out_dir:
             (self.out_dir / "operator_result.json").write_text(

@@ -4,6 +4,13 @@ Each sub-command lives in a module of its own under ``tools/`` that exposes
 ``register(subparsers)``; this file only collects them and dispatches. Modules
 keep heavy imports (casadi, matplotlib, zenoh) inside their handlers so that
 ``srpt --help`` stays fast.
+
+Exit codes (README "Exit codes"): 0 done (``srpt run``: the lap completed); 1 ``srpt run``:
+the lap ran but did not complete; 2 a user's mistake — bad configuration or input file, a
+port in use, nothing at an endpoint, peers that never appeared — told in one line naming
+its cause, without a traceback; 3 ``srpt run``: a node failed (its own message is
+printed); 130 interrupted (SIGINT or SIGTERM; ``srpt run`` writes a partial summary).
+A Python traceback means a bug.
 """
 
 from __future__ import annotations
@@ -12,6 +19,8 @@ import argparse
 import importlib
 import os
 import sys
+
+from tools.cli_common import EXIT_INTERRUPTED, EXIT_USER_ERROR, USER_ERRORS
 
 #: Modules that contribute sub-commands, in the order shown by ``--help``.
 COMMAND_MODULES = (
@@ -46,12 +55,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:  # bad input: say so, no traceback
-        print(f"srpt {args.command}: error: {exc}", file=sys.stderr)
-        return 2
     except BrokenPipeError:  # output piped into head & co., which stopped reading
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
         return 0
+    except USER_ERRORS as exc:  # bad input: say so, no traceback
+        print(f"srpt {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the command took signals
+        print(f"srpt {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

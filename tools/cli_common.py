@@ -6,7 +6,18 @@ Kept apart from the command modules so that they import it, not each other.
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
 from pathlib import Path
+
+USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, PermissionError,
+               IsADirectoryError, NotADirectoryError, ConnectionError, TimeoutError)
+"""What a user's mistake raises (its message names the cause): one line, exit 2."""
+EXIT_LAP_INCOMPLETE = 1
+EXIT_USER_ERROR = 2
+EXIT_NODE_FAILED = 3
+EXIT_INTERRUPTED = 130
+"""Exit codes of ``srpt`` (README "Exit codes"; ``tools/cli.py``)."""
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
@@ -15,3 +26,41 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a setting, e.g. vehicle.speed_kph=18 "
                    "(repeatable; the value is read as TOML)")
+
+
+class StopSignals:
+    """While active (``with``): SIGINT and SIGTERM set :attr:`event` instead of killing the
+    command, so that it can stop its nodes, flush its logs and write what it has; a second
+    signal raises KeyboardInterrupt (``srpt`` then exits 130 at once).
+
+    Only the main thread can take signals: elsewhere this does nothing but hold the event.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, event: threading.Event | None = None):
+        self.event = event or threading.Event()
+        self.signum: int | None = None
+        """The first signal received, None if none."""
+        self._old: dict[int, object] = {}
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum else ""
+
+    def _handler(self, signum, frame) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        self.event.set()
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old.clear()

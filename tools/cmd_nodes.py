@@ -12,11 +12,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import signal
+import sys
 import threading
+import time
 from pathlib import Path
 
-from tools.cli_common import add_config_args
+from tools.cli_common import EXIT_INTERRUPTED, StopSignals, add_config_args
 
 ROLES = {"vehicle": "the vehicle node (plant, sensors, control)",
          "operator": "the operator node (look-ahead driver / human model)",
@@ -38,10 +39,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_role(args: argparse.Namespace) -> int:
+    """One node until its end; SIGINT/SIGTERM stop it cleanly (exit 130): logs flushed,
+    the trajectory written, the node's result so far marked ``"interrupted": true``."""
+    with StopSignals() as signals:
+        return _run_role(args, signals)
+
+
+def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
     from common.config import EndpointConfig, load_config, to_toml
-    from common.runtime import run_node
-    from common.zenoh_transport import ZenohConfig, ZenohTransport
-    from tools import runner
+    from tools import preflight
 
     cfg = load_config(args.config, args.overrides)
     role = "proxy" if args.role == "netem" else args.role
@@ -49,35 +55,89 @@ def run_role(args: argparse.Namespace) -> int:
     ep = dataclasses.replace(ep, listen=tuple(args.listen) if args.listen else ep.listen,
                              connect=tuple(args.connect) if args.connect else ep.connect)
     cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, **{role: ep}))
+    preflight.check_node(cfg, args.role)  # before any session or run folder
     run_dir = args.run_dir or Path(cfg.out_dir) / cfg.run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     if not (run_dir / "config.toml").exists():
         (run_dir / "config.toml").write_text(to_toml(cfg))
-    transport = ZenohTransport(ZenohConfig.for_role(cfg.zenoh, role, cfg.run_id))
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    try:
-        if args.role == "netem":
-            from netem.proxy import run_proxy
+    from common.zenoh_transport import ZenohConfig, ZenohTransport
 
-            proxy = runner.make_proxy(cfg, transport, run_dir)
-            try:
-                stats = run_proxy(proxy, stop)
-            finally:
-                runner.write_json(run_dir / "netem_stats.json", proxy.stats())
-                proxy.close()
-            print(json.dumps(stats))
-        else:
-            make = runner.make_vehicle if args.role == "vehicle" else runner.make_operator
-            node = make(cfg, transport, run_dir)
-            try:
-                run_node(node, cfg.zenoh.startup_timeout_s, stop)
-                print(json.dumps({"node": node.name, "loop_wall_time_s": node.loop_wall_time_s,
-                                  "wait_s": node.wait_s, "waits": node.waits}))
-            finally:
-                node.close()
-    except KeyboardInterrupt:
-        return 130
+    stop = signals.event
+    timeout_s = cfg.zenoh.startup_timeout_s
+    t0 = time.monotonic()
+    transport = ZenohTransport(ZenohConfig.for_role(cfg.zenoh, role, cfg.run_id))
+    try:
+        if not transport.wait_connected(timeout_s, stop):
+            return _interrupted(args.role, signals, run_dir)
+        timeout_s = max(timeout_s - (time.monotonic() - t0), 1.0)
+        if args.role == "netem":
+            return _run_proxy(cfg, transport, run_dir, signals)
+        return _run_node(args.role, cfg, transport, run_dir, timeout_s, signals)
     finally:
         transport.close()
+
+
+def _interrupted(role: str, signals: StopSignals, run_dir: Path, t_s: float | None = None
+                 ) -> int:
+    at = f" at t = {t_s:.2f} s" if t_s is not None else ""
+    print(f"srpt {role}: stopped by {signals.name}{at}; logs in {run_dir}", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals) -> int:
+    """The proxy until both directions end, the vehicle disappears or a signal."""
+    from common import keys
+    from common.lifecycle import PeerLoss
+    from netem.proxy import run_proxy
+    from tools import runner
+
+    stop = signals.event
+    vehicle = PeerLoss("vehicle")
+    own = keys.alive(cfg.run_id, "vehicle")  # the vehicle's own token, not our relay of it
+
+    def on_alive(key: str, alive: bool) -> None:
+        if key == own:
+            vehicle.on_change("vehicle", alive)
+            if not alive:  # end once the grace has passed without its return
+                timer = threading.Timer(vehicle.grace_s + 0.01,
+                                        lambda: vehicle.expired() and stop.set())
+                timer.daemon = True
+                timer.start()
+
+    proxy = runner.make_proxy(cfg, transport, run_dir)
+    watch = transport.watch_alive(keys.alive(cfg.run_id), on_alive)
+    try:
+        stats = run_proxy(proxy, stop)
+    finally:
+        watch.close()
+        runner.write_json(run_dir / "netem_stats.json", proxy.stats())
+        proxy.close()
+    if signals.signum is not None:
+        return _interrupted("netem", signals, run_dir)
+    if vehicle.expired():
+        print("srpt netem: the vehicle disappeared; the proxy ends", file=sys.stderr)
+    print(json.dumps(stats))
+    return 0
+
+
+def _run_node(role: str, cfg, transport, run_dir: Path, timeout_s: float,
+              signals: StopSignals) -> int:
+    """The vehicle or the operator until its end or a signal."""
+    from common.runtime import run_node
+    from tools import runner
+
+    make = runner.make_vehicle if role == "vehicle" else runner.make_operator
+    node = make(cfg, transport, run_dir)
+    try:
+        run_node(node, timeout_s, signals.event)  # (a stop mid-run still calls finish())
+        interrupted = signals.signum is not None and node.next_tick_us() is not None
+        if interrupted:  # the result so far, for srpt run's partial summary
+            result = getattr(node, "summary", None) or node.result()
+            runner.write_json(run_dir / f"{role}_result.json", {**result, "interrupted": True})
+    finally:
+        node.close()  # flushes the log and writes the trajectory
+    if interrupted:
+        return _interrupted(role, signals, run_dir, node.t_us / 1e6)
+    print(json.dumps({"node": node.name, "loop_wall_time_s": node.loop_wall_time_s,
+                      "wait_s": node.wait_s, "waits": node.waits}))
     return 0

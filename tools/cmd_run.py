@@ -6,6 +6,12 @@ same nodes in one process; ``--clock wall`` runs in real time. The run folder
 (``runs/<run id>/``) receives the config, every node's message log, the vehicle's
 trajectory and ``summary.json``. ``--viewer``, ``--rrd FILE`` and ``--viz-connect URL`` log
 the run to Rerun alongside (``tools/viz.py``; its cost goes to ``viz_stats.json``).
+
+The whole configuration (link file, track, TLS files, endpoints) is checked before any node
+starts. Exit codes: 0 the lap completed; 1 it did not (off course, time limit); 2 a
+mistake in the input, told in one line; 3 a node failed (its own message is printed);
+130 interrupted (Ctrl-C or SIGTERM: every node stops, the summary so far is written,
+marked "interrupted": true).
 """
 
 from __future__ import annotations
@@ -15,7 +21,14 @@ import json
 from pathlib import Path
 
 from common import jsonio
-from tools.cli_common import add_config_args
+from tools.cli_common import (
+    EXIT_INTERRUPTED,
+    EXIT_LAP_INCOMPLETE,
+    EXIT_NODE_FAILED,
+    EXIT_USER_ERROR,
+    StopSignals,
+    add_config_args,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,6 +65,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    with StopSignals() as signals:
+        return _run(args, signals)
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def _run(args: argparse.Namespace, signals: StopSignals) -> int:
+    import sys
+
     from common.config import load_config
     from common.metrics import format_region_table
     from tools import runner
@@ -65,7 +89,12 @@ def run(args: argparse.Namespace) -> int:
         from tools.viz import VizOptions
 
         viz = VizOptions(spawn=args.viewer, save=args.rrd, connect=tuple(args.viz_connect))
-    summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None)
+    try:
+        summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None,
+                             stop=signals.event)
+    except runner.NodeFailed as exc:  # the node's own message, no launcher traceback
+        print(f"srpt run: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR if exc.user_error else EXIT_NODE_FAILED
     text = jsonio.dumps(summary, indent=2)
     if args.summary:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
@@ -77,11 +106,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"mode {summary['mode']}, delay {summary['delay']}, seed {summary['seed']}, "
               f"{summary['transport']}, {summary['clock']} clock")
         print(format_region_table(summary["regions"]))
-        print(f"lap: max|dY| {summary['dy_max_m']:.3f} m, RMS dY {summary['dy_rms_m']:.3f} m, "
+        print(f"lap: max|dY| {_fmt(summary['dy_max_m'], '.3f')} m, RMS dY "
+              f"{_fmt(summary['dy_rms_m'], '.3f')} m, "
               f"{summary['sim_time_s']:.1f} s simulated in {summary['wall_time_s']:.1f} s "
               f"wall; messages sent {m['sent']}, delivered {m['delivered']}, dropped "
               f"{m['dropped']}, rejected {m['rejected']}; safe stops {summary['safe_stops']}"
-              + ("" if summary["completed"] else "  (DID NOT COMPLETE)"))
+              + ("  (INTERRUPTED)" if summary["interrupted"] else
+                 "" if summary["completed"] else "  (DID NOT COMPLETE)"))
         road = summary.get("off_road")
         if road is not None:
             print("left the road: " + (f"{road['time_s']:.2f} s beyond an edge, first at "
@@ -94,6 +125,11 @@ def run(args: argparse.Namespace) -> int:
 
             print(format_cost(json.loads(viz_stats.read_text())))
         print(f"run folder: {summary['run_dir']}")
+    if summary["interrupted"]:
+        print(f"srpt run: interrupted by {signals.name or 'a stop'} after "
+              f"{summary['sim_time_s']:.2f} s simulated; partial summary in "
+              f"{Path(summary['run_dir']) / 'summary.json'}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if args.mcap is not None:
         from tools.cmd_export import print_export
         from tools.mcap_export import export_mcap
@@ -101,4 +137,4 @@ def run(args: argparse.Namespace) -> int:
         result = export_mcap(summary["run_dir"], args.mcap)
         if not args.json:
             print_export(result, args.mcap)
-    return 0 if summary["completed"] else 1
+    return 0 if summary["completed"] else EXIT_LAP_INCOMPLETE

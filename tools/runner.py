@@ -9,6 +9,14 @@ trajectory ``vehicle_traj.csv``, each node's result JSON, ``netem_stats.json`` a
 The summary's keys are stable (scripts use them). The wall-time fields are listed in
 :data:`WALL_FIELDS`; everything else is identical between two runs of the same config and
 seed on the virtual clock, in-process or over Zenoh.
+
+Faults (issue 13, items 6-7): :func:`run` checks the whole configuration
+(:mod:`tools.preflight`) before it creates the folder or starts a node; over Zenoh it
+watches every node and, on the first that fails, stops the others and raises
+:class:`NodeFailed` with that node's own message (within ~1.5 s). A ``stop`` event (SIGINT
+or SIGTERM on ``srpt run``) stops every node, which writes what it has; the summary is
+then partial and marked ``"interrupted": true`` (the vehicle's lap so far, scored; from its
+trajectory file alone if it left no result).
 """
 
 from __future__ import annotations
@@ -26,6 +34,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from common import jsonio
 from common.config import RunConfig, to_toml
 
@@ -40,6 +50,27 @@ WALL_FIELDS = ("wall_time_s", "realtime_factor", "loop_wall_time_s", "loop_realt
 ``compute_s`` the wall seconds the vehicle spent in its numerical cores: plant, track
 lookups, EKF (sensors included), NMPC; ``clock_stats`` per node the wall clock's ticks
 that started late, ``{"overruns": n, "worst_late_ms": x}``)."""
+ROLES = ("netem", "vehicle", "operator")
+"""The node processes of a run over Zenoh, in their start order."""
+POLL_S = 0.05
+"""How often the launcher looks at its nodes, s."""
+FAIL_GRACE_S = 1.0
+"""After a node failed: how long the others get to end on SIGTERM before SIGKILL, s."""
+STOP_GRACE_S = 10.0
+"""After a stop (SIGINT/SIGTERM): how long the nodes get to write what they have, s."""
+END_WAIT_S = 30.0
+"""After the first node ended normally: how long the others may take to end, s."""
+
+
+class NodeFailed(RuntimeError):
+    """A node of a run over Zenoh failed: it exited with an error, was killed, or did not
+    end. The message is the node's own (its one-line error, or the tail of its output)."""
+
+    def __init__(self, role: str, message: str, user_error: bool = False):
+        super().__init__(message)
+        self.role = role
+        self.user_error = user_error
+        """The node stopped on a user's mistake (it exited 2 with a one-line error)."""
 
 
 def load_track(cfg: RunConfig) -> Track:
@@ -114,12 +145,13 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None,
-                  telemetry_log: bool = False) -> dict:
+                  telemetry_log: bool = False, stop: threading.Event | None = None) -> dict:
     """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too;
     ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`).
 
     Returns the nodes' results as :func:`summarize` takes them: ``{"vehicle": ...,
-    "operator": ..., "netem": ...}``.
+    "operator": ..., "netem": ...}``; if ``stop`` was set before the vehicle's end, the
+    results so far, the vehicle's marked ``"interrupted": true``.
     """
     from common.runtime import run_node, run_virtual_inprocess
     from common.transport import InMemoryBus
@@ -139,13 +171,13 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
     results: dict = {}
     try:
         if cfg.clock == "virtual":
-            run_virtual_inprocess([vehicle, operator])
+            run_virtual_inprocess([vehicle, operator], stop)
         else:
             errors: list[BaseException] = []
 
             def target(node):
                 try:
-                    run_node(node, cfg.zenoh.startup_timeout_s)
+                    run_node(node, cfg.zenoh.startup_timeout_s, stop)
                 except BaseException as exc:  # reported below, in the caller's thread
                     errors.append(exc)
 
@@ -157,7 +189,10 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
                 t.join()
             if errors:
                 raise errors[0]
-        results = {"vehicle": vehicle.summary, "operator": operator.result()}
+        veh = vehicle.summary
+        if veh is None:  # stopped before its end: what it has
+            veh = {**vehicle.result(), "interrupted": True}
+        results = {"vehicle": veh, "operator": operator.result()}
     finally:
         results["netem"] = proxy.stats()
         write_json(run_dir / "netem_stats.json", results["netem"])
@@ -183,13 +218,22 @@ def node_command(role: str, run_dir: Path) -> list[str]:
 
 
 def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
-                  viz=None, telemetry_log: bool = False) -> None:
+                  viz=None, telemetry_log: bool = False,
+                  stop: threading.Event | None = None) -> bool:
     """The three nodes as separate processes talking over Zenoh on loopback.
 
     The three start at once, none waits for another to be built: each opens its session
     and waits for its peers (``zenoh.startup_timeout_s``). The vehicle loads its compiled
     CasADi code from the cache, or compiles it on a first start on a fresh machine (seconds;
     it is then inside the peers' start-up timeout).
+
+    Every node is watched (each in a process group of its own, so that a Ctrl-C reaches
+    the launcher alone, which then stops them): the first that exits with an error or is
+    killed stops the run — the others get SIGTERM, then SIGKILL after
+    :data:`FAIL_GRACE_S` — and :class:`NodeFailed` carries that node's own message. Once
+    one node has ended, the others have :data:`END_WAIT_S` to end too. ``stop`` set: every
+    node gets SIGTERM and :data:`STOP_GRACE_S` to write what it has; returns True (False
+    after the vehicle's normal end).
 
     ``viz``: also an ``srpt viz`` process (a Zenoh client of the proxy), started before the
     vehicle and the operator so that it sees their first samples; ``telemetry_log``: a
@@ -199,11 +243,13 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     procs: dict[str, subprocess.Popen] = {}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     viz_proc = recorder = rec_transport = None
+    grace_s = FAIL_GRACE_S  # how the nodes left running are stopped at the end
     try:
-        for role in ("netem", "vehicle", "operator"):
+        for role in ROLES:
             with open(run_dir / f"{role}.stderr", "w") as err:
                 procs[role] = subprocess.Popen(node_command(role, run_dir), stdout=err,
-                                               stderr=subprocess.STDOUT, env=env)
+                                               stderr=subprocess.STDOUT, env=env,
+                                               process_group=0)
             if role == "netem" and telemetry_log:
                 from tools.viz_process import connectable, open_viewer_transport
 
@@ -215,50 +261,144 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                 from tools.viz_process import start_viz_process
 
                 viz_proc = start_viz_process(run_dir, viz, cfg.zenoh.startup_timeout_s, env)
-        end = time.monotonic() + timeout_s
-        for role in ("vehicle", "operator", "netem"):
-            left = max(end - time.monotonic(), 1.0)
-            try:
-                rc = procs[role].wait(timeout=left if role == "vehicle" else min(left, 30.0))
-            except subprocess.TimeoutExpired:
-                raise RuntimeError(f"{role} did not finish in time; see "
-                                   f"{run_dir / (role + '.stderr')}") from None
-            if rc != 0:
-                tail = (run_dir / f"{role}.stderr").read_text()[-2000:]
-                raise RuntimeError(f"{role} exited with {rc}:\n{tail}")
+        interrupted = watch_nodes(procs, run_dir, timeout_s, stop)
+        if interrupted:
+            grace_s = STOP_GRACE_S
+        return interrupted
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        stop_nodes(procs, grace_s)
         if viz_proc is not None:
             from tools.viz_process import stop_viz_process
 
-            stop_viz_process(viz_proc)
+            stop_viz_process(viz_proc, 15.0 if all(p.returncode == 0 for p in procs.values())
+                             else 0.0)
         if recorder is not None:
             recorder.close()
             rec_transport.close()
+
+
+def watch_nodes(procs: dict[str, subprocess.Popen], run_dir: Path, timeout_s: float,
+                stop: threading.Event | None = None) -> bool:
+    """Wait until every node has ended (False) or ``stop`` is set (True); NodeFailed on
+    the first node that fails, that does not end within :data:`END_WAIT_S` of another's
+    end, or on a vehicle still running after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    first_end: tuple[str, float] | None = None
+    while True:
+        if stop is not None and stop.is_set():
+            return True
+        for role, p in procs.items():
+            rc = p.poll()
+            if rc is not None and rc != 0:
+                raise NodeFailed(role, f"{role} {exit_text(rc)}: "
+                                 f"{child_message(run_dir / f'{role}.stderr')}",
+                                 user_error=rc == 2)
+        running = [r for r, p in procs.items() if p.returncode is None]
+        if not running:
+            return False
+        now = time.monotonic()
+        if first_end is None and len(running) < len(procs):
+            first_end = (next(r for r in procs if r not in running), now)
+        if first_end is not None and now - first_end[1] > END_WAIT_S:
+            raise NodeFailed(running[0], f"{', '.join(running)} did not end within "
+                             f"{END_WAIT_S:g} s after the {first_end[0]} ended; see "
+                             f"{run_dir / (running[0] + '.stderr')}")
+        if now > deadline:
+            raise NodeFailed("vehicle", f"the run did not end within {timeout_s:g} s; see "
+                             f"{run_dir / 'vehicle.stderr'}")
+        time.sleep(POLL_S)
+
+
+def stop_nodes(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
+    """SIGTERM to every node still running, SIGKILL to those left after ``grace_s``."""
+    running = [p for p in procs.values() if p.poll() is None]
+    for p in running:
+        p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for p in running:
+        try:
+            p.wait(timeout=max(deadline - time.monotonic(), 0.01))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def exit_text(rc: int) -> str:
+    """How a process ended, from its return code."""
+    if rc < 0:
+        try:
+            return f"was killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"was killed by signal {-rc}"
+    return "was interrupted" if rc == 130 else f"exited with {rc}"
+
+
+def child_message(path: Path) -> str:
+    """A node's own account of how it ended, from its output file: its one-line error
+    (``srpt ROLE: error: …``), else the tail of what it wrote (a traceback: a bug)."""
+    text = path.read_text(errors="replace") if path.exists() else ""
+    lines = [line for line in text.splitlines() if line.strip()]
+    for line in reversed(lines):
+        if line.startswith("srpt ") and ": error: " in line:
+            return line
+    tail = "\n".join(lines[-20:])
+    return f"{path}:\n{tail}" if tail else f"no output (see {path})"
 
 
 def _read_json(path: Path, default=None):
     return json.loads(path.read_text()) if path.exists() else default
 
 
+def vehicle_result_from_trajectory(cfg: RunConfig, run_dir: Path) -> dict:
+    """What is known of a vehicle that left no result (killed before it wrote one): the
+    lap in its ``vehicle_traj.csv`` so far, scored as the vehicle scores it; message
+    counts, solve times and the EKF's scores unknown (empty or None)."""
+    from common.metrics import lap_summary
+    from common.road import off_road_summary
+    from vehicle_side.recorder import TRAJ_COLUMNS
+    from vehicle_side.stack import TICK_US
+
+    path = run_dir / "vehicle_traj.csv"
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines()[1:]:
+            values = line.split(",")
+            if len(values) == len(TRAJ_COLUMNS):  # a row cut by the kill is left out
+                try:
+                    rows.append([float(v) for v in values])
+                except ValueError:
+                    continue
+    arr = np.array(rows, dtype=float).reshape(-1, len(TRAJ_COLUMNS))
+    tr = {name: arr[:, i] for i, name in enumerate(TRAJ_COLUMNS)}
+    track = load_track(cfg)
+    stops = np.diff(np.concatenate(([0.0], tr["safe_stop"]))) > 0
+    return {"completed": False, "off_course": False,
+            "sim_time_s": float(tr["t_s"][-1] + TICK_US / 1e6) if len(arr) else 0.0,
+            **lap_summary(track, tr),
+            "off_road": off_road_summary(track, tr["s_m"], tr["dy_m"], TICK_US / 1e6),
+            "nmpc": None, "ekf": None, "compute_s": None, "safe_stops": int(stops.sum()),
+            "vehicle_messages": {}, "events": [], "loop_wall_time_s": 0.0,
+            "clock_stats": None, "interrupted": True, "from_trajectory": True}
+
+
 def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
-              results: dict | None = None) -> dict:
+              results: dict | None = None, interrupted: bool = False) -> dict:
     """summary.json from the nodes' results (issue-3 schema; keys only ever added).
 
     ``results``: ``{"vehicle", "operator", "netem"}`` as :func:`run_inprocess` returns
     them; without (the nodes ran as processes), the result files in ``run_dir``.
+    ``interrupted``: the run was stopped before its end (the vehicle's result may then
+    be missing: its trajectory file is scored instead); the summary says so, as it does
+    when the vehicle's result is marked interrupted.
     """
     if results is None:
         results = {"vehicle": _read_json(run_dir / "vehicle_result.json"),
                    "operator": _read_json(run_dir / "operator_result.json"),
                    "netem": _read_json(run_dir / "netem_stats.json")}
     veh = results["vehicle"]
+    if veh is None and interrupted:
+        veh = vehicle_result_from_trajectory(cfg, run_dir)
+    interrupted = bool(interrupted or veh.get("interrupted", False))
     op = results.get("operator") or {"operator_messages": {}}
     net = results.get("netem") or {}
     vm, om = veh["vehicle_messages"], op.get("operator_messages", {})
@@ -272,7 +412,8 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
         "seed": cfg.seed,
         "transport": cfg.transport,
         "clock": cfg.clock,
-        "completed": veh["completed"],
+        "completed": veh["completed"] and not interrupted,
+        "interrupted": interrupted,
         "off_course": veh["off_course"],
         "sim_time_s": veh["sim_time_s"],
         "wall_time_s": wall_time_s,
@@ -309,7 +450,8 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
     return summary
 
 
-def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = False) -> dict:
+def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = False,
+        stop: threading.Event | None = None) -> dict:
     """Prepare, execute and summarise one run; returns the summary.
 
     ``plant``, ``nmpc``: objects to reuse in-process (a sweep worker keeps one of each);
@@ -319,12 +461,22 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     thread in-process, an ``srpt viz`` process over Zenoh); its cost goes to
     ``viz_stats.json`` in the run folder. ``telemetry_log``: record the telemetry side
     channel to ``telemetry.log`` in the run folder (``srpt run --mcap``).
+
+    The configuration is checked first (:func:`tools.preflight.check_run`: ValueError or
+    FileNotFoundError naming the cause, before any folder or node). ``stop`` (an event a
+    signal handler sets): end the run early; the summary is then partial and marked
+    ``"interrupted": true``. Over Zenoh, :class:`NodeFailed` if a node fails.
     """
+    from tools.preflight import check_run
+
+    check_run(cfg)
     cfg, run_dir = prepare_run(cfg)
     t0 = time.perf_counter()
     results = None
+    interrupted = False
     if cfg.transport == "inprocess":
-        results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log)
+        results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log, stop)
     else:
-        run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log)
-    return summarize(cfg, run_dir, time.perf_counter() - t0, results)
+        interrupted = run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log,
+                                    stop=stop)
+    return summarize(cfg, run_dir, time.perf_counter() - t0, results, interrupted)
