@@ -167,10 +167,12 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
             assert time.monotonic() < deadline, "vehicle did not start"
             time.sleep(0.1)
         procs["operator"].send_signal(signal.SIGKILL)
+        t_kill = time.time() - cfg.wall_origin_unix_us / 1e6  # on the run's timeline
         procs["operator"].wait()
         while sim_time() < 7.0:
             assert time.monotonic() < deadline
             time.sleep(0.1)
+        t_restart = time.time() - cfg.wall_origin_unix_us / 1e6
         procs["operator"] = subprocess.Popen(runner.node_command("operator", run_dir),
                                              stdout=subprocess.DEVNULL,
                                              stderr=subprocess.DEVNULL)
@@ -195,6 +197,8 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
     assert len(stops) == 1
     t_stop, t_resume = stops[0][0] / 1e6, events[i_resume][0] / 1e6
     assert 3.0 < t_stop < t_resume  # killed at t ≥ 3 s, restarted at t ≥ 7 s
+    print(f"\n[figure] operator SIGKILLed: safe stop {t_stop - t_kill:.3f} s after the kill; "
+          f"restarted: resume {t_resume - t_restart:.3f} s after the new process started")
     silent_ms = int(re.search(r"no valid uplink message for (\d+) ms", stops[0][2]).group(1))
     assert 500 < silent_ms <= 510
     import numpy as np

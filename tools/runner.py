@@ -190,8 +190,8 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
             if errors:
                 raise errors[0]
         veh = vehicle.summary
-        if veh is None:  # stopped before its end: what it has
-            veh = {**vehicle.result(), "interrupted": True}
+        if stop is not None and stop.is_set() and vehicle.next_tick_us() is not None:
+            veh = {**(veh or vehicle.result()), "interrupted": True}  # what it has so far
         results = {"vehicle": veh, "operator": operator.result()}
     finally:
         results["netem"] = proxy.stats()

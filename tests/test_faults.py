@@ -1,0 +1,378 @@
+"""Faults and user mistakes (issue 13, items 6-7): errors that name their cause, clean ends.
+
+Every figure measured here is printed (``pytest -s`` shows them); the bounds asserted are
+generous (the issue's 2 s is what the code aims at; an overloaded CI machine may be slower).
+Network tests use 127.0.0.1 with ports picked free, and bounded runs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import load_config
+from common.lifecycle import PeerLoss
+from common.metrics import format_region_table
+from common.zenoh_transport import ZenohConfig, ZenohTransport
+from tools import preflight, runner
+
+ROOT = Path(__file__).resolve().parents[1]
+LONG = ["vehicle.s_end_m=1000.0", "vehicle.off_course_m=0.0"]
+"""A run that drives on until its time limit (never completes, never leaves the course)."""
+
+
+def srpt(*args: str, timeout: float = 120.0, cwd: Path | None = None
+         ) -> tuple[int, str, float]:
+    """Run ``srpt ARGS`` in a child process: (exit code, stderr, wall seconds)."""
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True,
+                       text=True, timeout=timeout, cwd=cwd or ROOT)
+    return p.returncode, p.stderr, time.monotonic() - t0
+
+
+def one_line(stderr: str) -> str:
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, stderr
+    assert "Traceback" not in stderr
+    return lines[0]
+
+
+def listening_socket() -> tuple[socket.socket, int]:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    return s, s.getsockname()[1]
+
+
+def traj_time_s(run_dir: Path) -> float:
+    """Simulated time of the last row of a live (wall-clock) trajectory file."""
+    path = run_dir / "vehicle_traj.csv"
+    lines = path.read_text().splitlines() if path.exists() else []
+    try:
+        return float(lines[-1].split(",")[0]) if len(lines) > 1 else 0.0
+    except ValueError:  # a row being written
+        return 0.0
+
+
+def wait_for(cond, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.05)
+
+
+def exit_time(p: subprocess.Popen, t0: float, timeout_s: float) -> tuple[int, float]:
+    rc = p.wait(timeout=timeout_s)
+    return rc, time.monotonic() - t0
+
+
+# --- bad input: one line, before any node starts ------------------------------------------
+BAD_INPUTS = {
+    "missing delay file": (["--delay", "{tmp}/missing.toml"], "link config not found"),
+    "negative delay": (["--delay", "{tmp}/neg.toml"], "value_s must be >= 0"),
+    "missing trace": (["--delay", "{tmp}/trace.toml"], "delay trace not found"),
+    "bad track": (["--track", "{tmp}/track.csv"], "unknown column"),
+    "unknown preset": (["--delay", "warp"], "unknown link preset 'warp'"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS)
+def test_bad_input_ends_srpt_run_at_once_with_its_cause(tmp_path, case):
+    (tmp_path / "neg.toml").write_text('[downlink.delay]\nmodel = "constant"\nvalue_s = -0.1\n')
+    (tmp_path / "trace.toml").write_text('[uplink.delay]\nmodel = "trace"\npath = "gone.csv"\n')
+    (tmp_path / "track.csv").write_text("x,y\n0,0\n1,0\n")
+    args, cause = BAD_INPUTS[case]
+    rc, err, wall_s = srpt("run", *(a.format(tmp=tmp_path) for a in args),
+                           "--out-dir", str(tmp_path / "runs"))
+    print(f"\n[figure] srpt run, {case}: exit {rc} after {wall_s:.2f} s")
+    assert rc == 2
+    line = one_line(err)
+    assert line.startswith("srpt run: error: ") and cause in line
+    assert not (tmp_path / "runs").exists()  # no run folder, no node started
+    assert wall_s < 30  # was a 62 s hang
+
+
+def test_standalone_nodes_refuse_a_bad_config_in_one_line(tmp_path):
+    rc, err, wall_s = srpt("netem", "--set", f"delay='{tmp_path}/missing.toml'",
+                           "--run-dir", str(tmp_path / "n"))
+    print(f"\n[figure] srpt netem, missing delay file: exit {rc} after {wall_s:.2f} s")
+    assert rc == 2 and "link config not found" in one_line(err)
+    rc, err, wall_s = srpt("vehicle", "--set", f"track='{tmp_path}/none.csv'",
+                           "--run-dir", str(tmp_path / "v"))
+    print(f"[figure] srpt vehicle, missing track: exit {rc} after {wall_s:.2f} s")
+    assert rc == 2 and "track file not found" in one_line(err)
+
+
+# --- endpoints: one line naming the endpoint ----------------------------------------------
+def test_port_in_use_is_one_line_naming_the_endpoint(tmp_path):
+    sock, port = listening_socket()
+    ep = f"tcp/127.0.0.1:{port}"
+    try:
+        sets = [f'zenoh.proxy.listen=["{ep}"]', f'zenoh.vehicle.connect=["{ep}"]',
+                f'zenoh.operator.connect=["{ep}"]']
+        rc, err, wall_s = srpt("run", *(a for s in sets for a in ("--set", s)),
+                               "--out-dir", str(tmp_path / "runs"))
+        print(f"\n[figure] srpt run, port in use: exit {rc} after {wall_s:.2f} s")
+        assert rc == 2
+        line = one_line(err)
+        assert ep in line and "in use" in line
+        rc, err, wall_s = srpt("netem", "--listen", ep, "--run-dir", str(tmp_path / "n"))
+        print(f"[figure] srpt netem --listen, port in use: exit {rc} after {wall_s:.2f} s")
+        assert rc == 2
+        line = one_line(err)
+        assert ep in line and "in use" in line
+    finally:
+        sock.close()
+
+
+def test_zenoh_errors_are_one_line_naming_the_endpoint():
+    """The transport's own messages (when a port is taken between the check and the
+    session, or on an address that is not this host's), without Rust source locations."""
+    sock, port = listening_socket()
+    try:
+        with pytest.raises(ConnectionError) as exc:
+            ZenohTransport(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+        text = str(exc.value)
+        assert text == f"cannot listen on tcp/127.0.0.1:{port}: it is in use (another " \
+                       "process listens there)"
+    finally:
+        sock.close()
+    with pytest.raises(ConnectionError, match="192.0.2.1.*not an address of this host"):
+        ZenohTransport(ZenohConfig(listen=(f"tcp/192.0.2.1:{port}",)))
+    with pytest.raises(ValueError, match="not an address of this host"):
+        preflight.check_listen((f"tcp/192.0.2.1:{port}",), "zenoh.proxy.listen")
+
+
+def test_nothing_listening_at_connect_is_one_line_naming_it(tmp_path):
+    ep = f"tcp/127.0.0.1:{runner.free_port()}"
+    rc, err, wall_s = srpt("vehicle", "--connect", ep, "--set", "zenoh.startup_timeout_s=2.0",
+                           "--run-dir", str(tmp_path / "v"))
+    print(f"\n[figure] srpt vehicle --connect, nothing listening, 2 s timeout: exit {rc} "
+          f"after {wall_s:.2f} s")
+    assert rc == 2
+    line = one_line(err)
+    assert line == f"srpt vehicle: error: nothing answered at {ep} in 2 s (is the proxy " \
+                   "running and listening there?)"
+
+
+# --- srpt run watches its nodes -----------------------------------------------------------
+def test_first_node_error_ends_the_run_with_that_nodes_message(tmp_path):
+    """A node that fails (here the proxy on a link file the check would have refused)
+    stops the run: the launcher names it and its own message, the others are stopped."""
+    bad = tmp_path / "neg.toml"
+    bad.write_text('[uplink.delay]\nmodel = "constant"\nvalue_s = -1.0\n')
+    cfg, run_dir = runner.prepare_run(load_config(None, [], mode="lad", delay=str(bad),
+                                                  out_dir=str(tmp_path)))
+    with pytest.raises(runner.NodeFailed) as exc:
+        runner.run_processes(cfg, run_dir)
+    after_s = time.time() - (run_dir / "netem.stderr").stat().st_mtime
+    print(f"\n[figure] srpt run, proxy failed: the launcher returned {after_s:.2f} s after "
+          "the proxy's last output")
+    e = exc.value
+    assert e.role == "netem" and e.user_error
+    assert str(e).startswith("netem exited with 2: srpt netem: error: ")
+    assert "value_s must be >= 0" in str(e) and "\n" not in str(e)
+    assert after_s < 10
+
+
+def _pid_of(role: str, run_dir: Path) -> int:
+    """The process of node ``role`` of the run in ``run_dir`` (from /proc)."""
+    for d in Path("/proc").iterdir():
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue
+        if role.encode() in cmd and str(run_dir).encode() in cmd:
+            return int(d.name)
+    raise AssertionError(f"no {role} process")
+
+
+@pytest.mark.slow
+def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
+    cfg, run_dir = runner.prepare_run(load_config(
+        None, [*LONG, "vehicle.max_time_s=60.0"], mode="lad", clock="wall", delay="paper",
+        out_dir=str(tmp_path)))
+    killed: list[float] = []
+
+    def kill_proxy():
+        try:
+            wait_for(lambda: traj_time_s(run_dir) > 1.0, 60, "the vehicle did not start")
+        except AssertionError:
+            return
+        os.kill(_pid_of("netem", run_dir), signal.SIGKILL)
+        killed.append(time.monotonic())
+
+    t = threading.Thread(target=kill_proxy, daemon=True)
+    t.start()
+    with pytest.raises(runner.NodeFailed, match="netem was killed by SIGKILL") as exc:
+        runner.run_processes(cfg, run_dir)
+    after_s = time.monotonic() - killed[0]
+    print(f"\n[figure] srpt run, proxy SIGKILLed: launcher done (others stopped) after "
+          f"{after_s:.2f} s")
+    assert not exc.value.user_error
+    assert after_s < 10
+    for role in ("vehicle", "operator"):  # they were stopped, not left behind
+        with pytest.raises(AssertionError):
+            _pid_of(role, run_dir)
+
+
+# --- clean ends -----------------------------------------------------------------------------
+def _start_nodes(tmp_path, max_time_s: float):
+    cfg = load_config(None, [*LONG, f"vehicle.max_time_s={max_time_s}"], mode="lad",
+                      clock="wall", delay="paper", out_dir=str(tmp_path))
+    cfg, run_dir = runner.prepare_run(cfg)
+    procs = {r: subprocess.Popen(runner.node_command(r, run_dir), stdout=subprocess.DEVNULL,
+                                 stderr=open(run_dir / f"{r}.stderr", "w"))  # noqa: SIM115
+             for r in runner.ROLES}
+    return cfg, run_dir, procs
+
+
+def _run_time_s(cfg) -> float:
+    """Now on the run's wall-clock timeline, s."""
+    return time.time() - cfg.wall_origin_unix_us / 1e6
+
+
+@pytest.mark.slow
+def test_killed_vehicle_ends_operator_and_proxy(tmp_path):
+    cfg, run_dir, procs = _start_nodes(tmp_path, 40.0)
+    try:
+        wait_for(lambda: traj_time_s(run_dir) > 2.0, 60, "the vehicle did not start")
+        procs["vehicle"].send_signal(signal.SIGKILL)
+        t0 = time.monotonic()
+        rc_op, t_op = exit_time(procs["operator"], t0, 30)
+        rc_net, t_net = exit_time(procs["netem"], t0, 30)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    print(f"\n[figure] vehicle SIGKILLed: operator exit {rc_op} after {t_op:.2f} s, proxy exit "
+          f"{rc_net} after {t_net:.2f} s")
+    assert rc_op == 0 and rc_net == 0
+    assert t_op < 10 and t_net < 10
+    events = json.loads((run_dir / "operator_result.json").read_text())["events"]
+    assert any("the vehicle disappeared" in e[2] for e in events)
+    assert "the vehicle disappeared" in (run_dir / "netem.stderr").read_text()
+    assert json.loads((run_dir / "netem_stats.json").read_text())["uplink"]["sent"] > 0
+
+
+@pytest.mark.slow
+def test_killed_proxy_stops_the_car_and_ends_the_operator(tmp_path):
+    """The proxy dies: the vehicle stops safely (the watchdog) and waits; the operator,
+    which can no longer see the vehicle, ends. SIGTERM then ends the vehicle cleanly."""
+    cfg, run_dir, procs = _start_nodes(tmp_path, 60.0)
+    try:
+        wait_for(lambda: traj_time_s(run_dir) > 3.0, 60, "the vehicle did not start")
+        procs["netem"].send_signal(signal.SIGKILL)
+        t_kill = _run_time_s(cfg)
+        t0 = time.monotonic()
+        rc_op, t_op = exit_time(procs["operator"], t0, 30)
+        wait_for(lambda: traj_time_s(run_dir) > t_kill + 5.0, 30, "the vehicle stalled")
+        procs["vehicle"].send_signal(signal.SIGTERM)
+        t1 = time.monotonic()
+        rc_veh, t_veh = exit_time(procs["vehicle"], t1, 30)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    result = json.loads((run_dir / "vehicle_result.json").read_text())
+    stop = next(e for e in result["events"] if e[1] == "safe_stop" and e[0] / 1e6 > t_kill)
+    latency_s = stop[0] / 1e6 - t_kill
+    d = np.genfromtxt(run_dir / "vehicle_traj.csv", delimiter=",", names=True)
+    print(f"\n[figure] proxy SIGKILLed: vehicle safe stop {latency_s:.3f} s after the kill "
+          f"({stop[2]}); operator exit {rc_op} after {t_op:.2f} s; vehicle SIGTERM → exit "
+          f"{rc_veh} after {t_veh:.2f} s")
+    assert rc_op == 0 and t_op < 10
+    assert rc_veh == 130 and t_veh < 10 and result["interrupted"]
+    assert 0.4 < latency_s < 3.0
+    assert d["speed_mps"][-1] < 0.2  # standing still when stopped
+    assert "Traceback" not in (run_dir / "vehicle.stderr").read_text()
+
+
+SIGNAL_CASES = {
+    "zenoh virtual SIGINT": ("zenoh", "virtual", signal.SIGINT),
+    "inprocess virtual SIGINT": ("inprocess", "virtual", signal.SIGINT),
+    "zenoh wall SIGTERM": ("zenoh", "wall", signal.SIGTERM),
+    "inprocess wall SIGTERM": ("inprocess", "wall", signal.SIGTERM),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", SIGNAL_CASES)
+def test_signal_on_srpt_run_writes_a_partial_summary_and_exits_130(tmp_path, case):
+    transport, clock, sig = SIGNAL_CASES[case]
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "tools.cli", "run", "--mode", "lad", "--delay", "paper",
+           "--transport", transport, "--clock", clock, "--out-dir", str(out),
+           *(a for s in [*LONG, "vehicle.max_time_s=600.0"] for a in ("--set", s))]
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        def running() -> bool:
+            logs = list(out.glob("*/vehicle.log"))
+            return bool(logs) and logs[0].stat().st_size > 20_000  # some seconds in
+        wait_for(running, 90, "the run did not start")
+        p.send_signal(sig)
+        t0 = time.monotonic()
+        _, err = p.communicate(timeout=60)
+        wall_s = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    (run_dir,) = out.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    print(f"\n[figure] srpt run ({case}): exit {p.returncode} {wall_s:.2f} s after the "
+          f"signal, {summary['sim_time_s']:.1f} s simulated")
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "interrupted by" in err
+    for f in run_dir.glob("*.stderr"):
+        assert "Traceback" not in f.read_text(), f
+    assert summary["interrupted"] and not summary["completed"]
+    assert 0 < summary["sim_time_s"] < 600 and summary["messages"]["sent"] > 0
+    assert math.isfinite(summary["dy_max_m"])
+    traj = np.genfromtxt(run_dir / "vehicle_traj.csv", delimiter=",", names=True)
+    assert abs(traj["t_s"][-1] + 0.01 - summary["sim_time_s"]) < 0.05  # the lap so far
+    assert wall_s < 15
+
+
+def test_a_vehicle_without_a_result_is_scored_from_its_trajectory(tmp_path):
+    """The launcher's fallback when the vehicle left no result (killed during a stop)."""
+    full = runner.run(load_config(None, ["vehicle.s_end_m=40.0", "vehicle.max_time_s=9.0"],
+                                  mode="lad", transport="inprocess", delay="paper",
+                                  out_dir=str(tmp_path)))
+    run_dir = Path(full["run_dir"])
+    (run_dir / "vehicle_result.json").unlink()
+    cfg = load_config(run_dir / "config.toml")
+    part = runner.summarize(cfg, run_dir, 1.0, interrupted=True)
+    assert part["interrupted"] and not part["completed"]
+    for key in ("sim_time_s", "dy_max_m", "dy_rms_m", "speed_max_mps", "regions",
+                "safe_stops", "off_road"):
+        assert part[key] == full[key], key  # the CSV holds each float's repr: exact
+    assert json.loads((run_dir / "summary.json").read_text())["interrupted"] is True
+    assert "-" in format_region_table(part["regions"])  # regions not reached: null, shown "-"
+
+
+def test_peer_loss_ends_only_after_the_grace():
+    now = [0.0]
+    loss = PeerLoss("vehicle", grace_s=0.5, clock=lambda: now[0])
+    loss.on_change("operator", False)
+    assert not loss.lost and not loss.expired()  # another peer
+    loss.on_change("vehicle", False)
+    now[0] = 0.4
+    assert loss.lost and not loss.expired()
+    loss.on_change("vehicle", True)  # back within the grace
+    now[0] = 1.0
+    assert not loss.expired()
+    loss.on_change("vehicle", False)
+    now[0] = 1.6
+    assert loss.expired() and loss.losses == 2
