@@ -136,6 +136,19 @@ def test_port_in_use_is_one_line_naming_the_endpoint(tmp_path):
         sock.close()
 
 
+def test_srpt_run_refuses_a_connect_endpoint_nobody_will_listen_on(tmp_path):
+    listen, wrong = (f"tcp/127.0.0.1:{runner.free_port()}" for _ in range(2))
+    sets = [f'zenoh.proxy.listen=["{listen}"]', f'zenoh.vehicle.connect=["{wrong}"]',
+            f'zenoh.operator.connect=["{listen}"]']
+    rc, err, wall_s = srpt("run", *(a for s in sets for a in ("--set", s)),
+                           "--out-dir", str(tmp_path / "runs"))
+    print(f"\n[figure] srpt run, vehicle connects where nothing listens: exit {rc} after "
+          f"{wall_s:.2f} s")
+    assert rc == 2
+    line = one_line(err)
+    assert "zenoh.vehicle.connect" in line and f"nothing listens at {wrong}" in line
+
+
 def test_zenoh_errors_are_one_line_naming_the_endpoint():
     """The transport's own messages (when a port is taken between the check and the
     session, or on an address that is not this host's), without Rust source locations."""
@@ -241,6 +254,26 @@ def _start_nodes(tmp_path, max_time_s: float):
 def _run_time_s(cfg) -> float:
     """Now on the run's wall-clock timeline, s."""
     return time.time() - cfg.wall_origin_unix_us / 1e6
+
+
+@pytest.mark.slow
+def test_operator_and_proxy_end_with_the_vehicle(tmp_path):
+    """Wall clock, three processes: a lap that ends at its time limit ends the run."""
+    cfg, run_dir, procs = _start_nodes(tmp_path, 3.0)
+    try:
+        assert procs["vehicle"].wait(timeout=90) == 0
+        t0 = time.monotonic()
+        rc_op, t_op = exit_time(procs["operator"], t0, 30)
+        rc_net, t_net = exit_time(procs["netem"], t0, 30)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    print(f"\n[figure] vehicle ended (wall clock): operator exit {rc_op} after {t_op:.2f} s, "
+          f"proxy exit {rc_net} after {t_net:.2f} s")
+    assert rc_op == 0 and rc_net == 0 and t_op < 10 and t_net < 10
+    s = runner.summarize(cfg, run_dir, 1.0)
+    assert not s["interrupted"] and s["sim_time_s"] == pytest.approx(3.0, abs=0.02)
 
 
 @pytest.mark.slow
@@ -376,3 +409,42 @@ def test_peer_loss_ends_only_after_the_grace():
     loss.on_change("vehicle", False)
     now[0] = 1.6
     assert loss.expired() and loss.losses == 2
+
+
+def _pids_of_run(run_dir: Path) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            cmd = (d / "cmdline").read_bytes()
+        except (OSError, ValueError):
+            continue
+        if str(run_dir).encode() in cmd and d.name.isdigit():
+            out.append(int(d.name))
+    return out
+
+
+@pytest.mark.slow
+def test_nodes_stop_when_srpt_run_is_killed(tmp_path):
+    """SIGKILL leaves the launcher no chance to stop its nodes: they stop by themselves."""
+    out = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--mode", "lad",
+                          "--out-dir", str(out), "--set", "vehicle.max_time_s=600.0",
+                          *(a for s in LONG for a in ("--set", s))], cwd=ROOT,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: any(f.stat().st_size > 20_000 for f in out.glob("*/vehicle.log")),
+                 90, "the run did not start")
+        (run_dir,) = out.iterdir()
+        p.kill()
+        p.wait()
+        t0 = time.monotonic()
+        wait_for(lambda: not _pids_of_run(run_dir), 30, "nodes left running")
+        gone_s = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+        for pid in _pids_of_run(out):
+            os.kill(pid, signal.SIGKILL)
+    print(f"\n[figure] srpt run SIGKILLed: its nodes gone {gone_s:.2f} s later")
+    assert json.loads((run_dir / "vehicle_result.json").read_text())["interrupted"]
+    assert "stopped by SIGTERM" in (run_dir / "vehicle.stderr").read_text()

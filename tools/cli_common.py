@@ -6,6 +6,7 @@ Kept apart from the command modules so that they import it, not each other.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import threading
 from pathlib import Path
@@ -18,6 +19,9 @@ EXIT_USER_ERROR = 2
 EXIT_NODE_FAILED = 3
 EXIT_INTERRUPTED = 130
 """Exit codes of ``srpt`` (README "Exit codes"; ``tools/cli.py``)."""
+LAUNCHER_ENV = "SRPT_LAUNCHER_PID"
+"""Set by ``srpt run`` (:mod:`tools.runner`) for its nodes to its pid: a node stops (as by
+SIGTERM) if its launcher goes."""
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
@@ -29,14 +33,14 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 class StopSignals:
-    """While active (``with``): SIGINT and SIGTERM set :attr:`event` instead of killing the
-    command, so that it can stop its nodes, flush its logs and write what it has; a second
-    signal raises KeyboardInterrupt (``srpt`` then exits 130 at once).
+    """While active (``with``): SIGINT, SIGTERM and SIGHUP set :attr:`event` instead of
+    killing the command, so that it can stop its nodes, flush its logs and write what it
+    has; a second signal raises KeyboardInterrupt (``srpt`` then exits 130 at once).
 
     Only the main thread can take signals: elsewhere this does nothing but hold the event.
     """
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self, event: threading.Event | None = None):
         self.event = event or threading.Event()
@@ -51,8 +55,23 @@ class StopSignals:
     def _handler(self, signum, frame) -> None:
         if self.signum is not None:
             raise KeyboardInterrupt
-        self.signum = signum
+        self.stop(signum)
+
+    def stop(self, signum: int = signal.SIGTERM) -> None:
+        """Stop as if ``signum`` had arrived (any thread)."""
+        if self.signum is None:
+            self.signum = signum
         self.event.set()
+
+    def stop_with_parent(self, pid: int, period_s: float = 0.2) -> None:
+        """Stop (as by SIGTERM) when process ``pid``, this one's parent, has gone: a node
+        whose launcher was killed does not run on alone."""
+        def watch():
+            while not self.event.wait(period_s):
+                if os.getppid() != pid:
+                    self.stop(signal.SIGTERM)
+
+        threading.Thread(target=watch, daemon=True, name="launcher-watch").start()
 
     def __enter__(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():

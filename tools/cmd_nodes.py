@@ -12,12 +12,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import threading
 import time
 from pathlib import Path
 
-from tools.cli_common import EXIT_INTERRUPTED, StopSignals, add_config_args
+from tools.cli_common import EXIT_INTERRUPTED, LAUNCHER_ENV, StopSignals, add_config_args
 
 ROLES = {"vehicle": "the vehicle node (plant, sensors, control)",
          "operator": "the operator node (look-ahead driver / human model)",
@@ -42,6 +43,9 @@ def run_role(args: argparse.Namespace) -> int:
     """One node until its end; SIGINT/SIGTERM stop it cleanly (exit 130): logs flushed,
     the trajectory written, the node's result so far marked ``"interrupted": true``."""
     with StopSignals() as signals:
+        launcher = os.environ.get(LAUNCHER_ENV)
+        if launcher:  # started by srpt run: stop with it
+            signals.stop_with_parent(int(launcher))
         return _run_role(args, signals)
 
 

@@ -10,7 +10,8 @@ its cause instead of a node that dies in a child process while the others wait f
 - the track file: it loads as the vehicle and the operator will load it;
 - the TLS files of every node that runs here (``srpt run``: in ``prepare_run``);
 - the listen endpoints of the nodes that run here: each can be bound now (a port another
-  process listens on, or an address that is not this host's, is named).
+  process listens on, or an address that is not this host's, is named); ``srpt run``: a
+  connect endpoint that no node of the run listens on must answer now.
 
 Every problem is a ``ValueError`` or ``FileNotFoundError`` whose message names the setting
 and the file or endpoint.
@@ -47,9 +48,9 @@ def check_links(cfg: RunConfig) -> None:
 def check_track(cfg: RunConfig) -> None:
     """The track file (if any) loads as the nodes will load it."""
     if cfg.track:
-        from tools.runner import load_track
+        from common.track import Track  # (as tools.runner.load_track: scipy, so here)
 
-        load_track(cfg)
+        Track.from_file(cfg.track)
 
 
 def _split(ep: str) -> tuple[str, str, int] | None:
@@ -92,6 +93,28 @@ def check_listen(endpoints: tuple[str, ...], where: str) -> None:
                 raise ValueError(f"cannot listen on {ep} ({where}): {why}") from None
 
 
+def _local(ep: str) -> str:
+    """A listen endpoint as a local node connects to it (any address → loopback)."""
+    return ep.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+
+
+def check_reachable(endpoints: tuple[str, ...], where: str, timeout_s: float = 1.0) -> None:
+    """Something accepts TCP connections at one of ``endpoints`` now (ValueError naming
+    them if nothing does); endpoints of other kinds pass."""
+    tried = []
+    for ep in endpoints:
+        parts = _split(ep)
+        if parts is None or parts[0] not in STREAM_PROTOCOLS:
+            return
+        try:
+            socket.create_connection(parts[1:], timeout=timeout_s).close()
+            return
+        except OSError as exc:
+            tried.append(f"{ep} ({exc.strerror or exc})")
+    if tried:
+        raise ValueError(f"{where}: nothing listens at {', '.join(tried)}")
+
+
 def check_tls(cfg: RunConfig, roles: tuple[str, ...]) -> None:
     """FileNotFoundError naming any TLS file of ``roles`` that is missing."""
     cfg.zenoh.check_files(roles)
@@ -103,8 +126,16 @@ def check_run(cfg: RunConfig) -> None:
     check_track(cfg)
     if cfg.transport == "zenoh":  # (the TLS files: tools.runner.prepare_run)
         if not cfg.zenoh.default_endpoints():  # the defaults get a fresh free port
+            z = cfg.zenoh
             for role in ("proxy", "vehicle", "operator"):
-                check_listen(getattr(cfg.zenoh, role).listen, f"zenoh.{role}.listen")
+                check_listen(getattr(z, role).listen, f"zenoh.{role}.listen")
+            ours = {_local(ep) for role in ("proxy", "vehicle", "operator")
+                    for ep in getattr(z, role).listen}
+            for role in ("vehicle", "operator"):  # the run's own, or something already up
+                connect = getattr(z, role).connect
+                if connect and not ours & set(connect):
+                    check_reachable(connect, f"zenoh.{role}.connect (none is a listen "
+                                             "endpoint of this run)")
 
 
 def check_node(cfg: RunConfig, role: str) -> None:

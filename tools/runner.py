@@ -228,7 +228,8 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     it is then inside the peers' start-up timeout).
 
     Every node is watched (each in a process group of its own, so that a Ctrl-C reaches
-    the launcher alone, which then stops them): the first that exits with an error or is
+    the launcher alone, which then stops them; a node stops by itself if the launcher
+    dies, :data:`tools.cli_common.LAUNCHER_ENV`): the first that exits with an error or is
     killed stops the run — the others get SIGTERM, then SIGKILL after
     :data:`FAIL_GRACE_S` — and :class:`NodeFailed` carries that node's own message. Once
     one node has ended, the others have :data:`END_WAIT_S` to end too. ``stop`` set: every
@@ -241,7 +242,9 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     """
     timeout_s = timeout_s or 600.0
     procs: dict[str, subprocess.Popen] = {}
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    from tools.cli_common import LAUNCHER_ENV
+
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
     viz_proc = recorder = rec_transport = None
     grace_s = FAIL_GRACE_S  # how the nodes left running are stopped at the end
     try:
