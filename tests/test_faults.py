@@ -65,6 +65,21 @@ def traj_time_s(run_dir: Path) -> float:
         return 0.0
 
 
+def driving(run_dir: Path, cfg, after_s: float) -> bool:
+    """A wall-clock vehicle is past ``after_s``, has caught up with real time (a node that
+    joins late first runs its missed ticks at once, unattended) and drives under control."""
+    path = run_dir / "vehicle_traj.csv"
+    lines = path.read_text().splitlines() if path.exists() else []
+    if len(lines) < 2:
+        return False
+    head, last = lines[0].split(","), lines[-1].split(",")
+    if len(last) != len(head):
+        return False
+    row = dict(zip(head, map(float, last), strict=True))
+    return (row["t_s"] > max(after_s, _run_time_s(cfg) - 1.0) and row["safe_stop"] == 0
+            and row["speed_mps"] > 3.0)
+
+
 def wait_for(cond, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not cond():
@@ -256,43 +271,37 @@ def _run_time_s(cfg) -> float:
     return time.time() - cfg.wall_origin_unix_us / 1e6
 
 
+def _kill_left(procs: dict[str, subprocess.Popen]) -> None:
+    for p in procs.values():
+        if p.poll() is None:
+            p.kill()
+
+
 @pytest.mark.slow
-def test_operator_and_proxy_end_with_the_vehicle(tmp_path):
-    """Wall clock, three processes: a lap that ends at its time limit ends the run."""
-    cfg, run_dir, procs = _start_nodes(tmp_path, 3.0)
+@pytest.mark.parametrize("how", ["ends", "is killed"])
+def test_operator_and_proxy_end_with_the_vehicle(tmp_path, how):
+    """Wall clock, three processes: the vehicle's lap ends at its time limit, or the
+    vehicle is SIGKILLed mid-run; either way the operator and the proxy end."""
+    cfg, run_dir, procs = _start_nodes(tmp_path, 3.0 if how == "ends" else 40.0)
     try:
-        assert procs["vehicle"].wait(timeout=90) == 0
+        if how == "ends":
+            assert procs["vehicle"].wait(timeout=90) == 0
+        else:
+            wait_for(lambda: driving(run_dir, cfg, 2.0), 60, "the vehicle did not start")
+            procs["vehicle"].send_signal(signal.SIGKILL)
         t0 = time.monotonic()
         rc_op, t_op = exit_time(procs["operator"], t0, 30)
         rc_net, t_net = exit_time(procs["netem"], t0, 30)
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-    print(f"\n[figure] vehicle ended (wall clock): operator exit {rc_op} after {t_op:.2f} s, "
-          f"proxy exit {rc_net} after {t_net:.2f} s")
-    assert rc_op == 0 and rc_net == 0 and t_op < 10 and t_net < 10
-    s = runner.summarize(cfg, run_dir, 1.0)
-    assert not s["interrupted"] and s["sim_time_s"] == pytest.approx(3.0, abs=0.02)
-
-
-@pytest.mark.slow
-def test_killed_vehicle_ends_operator_and_proxy(tmp_path):
-    cfg, run_dir, procs = _start_nodes(tmp_path, 40.0)
-    try:
-        wait_for(lambda: traj_time_s(run_dir) > 2.0, 60, "the vehicle did not start")
-        procs["vehicle"].send_signal(signal.SIGKILL)
-        t0 = time.monotonic()
-        rc_op, t_op = exit_time(procs["operator"], t0, 30)
-        rc_net, t_net = exit_time(procs["netem"], t0, 30)
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-    print(f"\n[figure] vehicle SIGKILLed: operator exit {rc_op} after {t_op:.2f} s, proxy exit "
-          f"{rc_net} after {t_net:.2f} s")
+        _kill_left(procs)
+    print(f"\n[figure] the vehicle {how} (wall clock): operator exit {rc_op} after "
+          f"{t_op:.2f} s, proxy exit {rc_net} after {t_net:.2f} s")
     assert rc_op == 0 and rc_net == 0
     assert t_op < 10 and t_net < 10
+    if how == "ends":
+        s = runner.summarize(cfg, run_dir, 1.0)
+        assert not s["interrupted"] and s["sim_time_s"] == pytest.approx(3.0, abs=0.02)
+        return
     events = json.loads((run_dir / "operator_result.json").read_text())["events"]
     assert any("the vehicle disappeared" in e[2] for e in events)
     assert "the vehicle disappeared" in (run_dir / "netem.stderr").read_text()
@@ -305,7 +314,7 @@ def test_killed_proxy_stops_the_car_and_ends_the_operator(tmp_path):
     which can no longer see the vehicle, ends. SIGTERM then ends the vehicle cleanly."""
     cfg, run_dir, procs = _start_nodes(tmp_path, 60.0)
     try:
-        wait_for(lambda: traj_time_s(run_dir) > 3.0, 60, "the vehicle did not start")
+        wait_for(lambda: driving(run_dir, cfg, 3.0), 60, "the vehicle did not start")
         procs["netem"].send_signal(signal.SIGKILL)
         t_kill = _run_time_s(cfg)
         t0 = time.monotonic()
@@ -315,9 +324,7 @@ def test_killed_proxy_stops_the_car_and_ends_the_operator(tmp_path):
         t1 = time.monotonic()
         rc_veh, t_veh = exit_time(procs["vehicle"], t1, 30)
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
+        _kill_left(procs)
     result = json.loads((run_dir / "vehicle_result.json").read_text())
     stop = next(e for e in result["events"] if e[1] == "safe_stop" and e[0] / 1e6 > t_kill)
     latency_s = stop[0] / 1e6 - t_kill

@@ -89,36 +89,47 @@ def _interrupted(role: str, signals: StopSignals, run_dir: Path, t_s: float | No
 
 
 def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals) -> int:
-    """The proxy until both directions end, the vehicle disappears or a signal."""
+    """The proxy until both directions end, a signal, or the vehicle's disappearance
+    (:mod:`common.lifecycle`): at once if its stream had not ended, else when the
+    operator's has ended or the operator has gone too (what is in flight goes out)."""
     from common import keys
     from common.lifecycle import PeerLoss
     from netem.proxy import run_proxy
     from tools import runner
 
     stop = signals.event
-    vehicle = PeerLoss("vehicle")
-    own = keys.alive(cfg.run_id, "vehicle")  # the vehicle's own token, not our relay of it
+    losses = {node: PeerLoss(node) for node in ("vehicle", "operator")}
+    own = {keys.alive(cfg.run_id, node): node for node in losses}  # theirs, not our relays
 
     def on_alive(key: str, alive: bool) -> None:
-        if key == own:
-            vehicle.on_change("vehicle", alive)
-            if not alive:  # end once the grace has passed without its return
-                timer = threading.Timer(vehicle.grace_s + 0.01,
-                                        lambda: vehicle.expired() and stop.set())
-                timer.daemon = True
-                timer.start()
+        node = own.get(key)
+        if node is not None:
+            losses[node].on_change(node, alive)
 
     proxy = runner.make_proxy(cfg, transport, run_dir)
+
+    def vehicle_gone() -> bool:
+        down_ended = proxy.dirs[keys.DOWN].final
+        return losses["vehicle"].expired() and (not down_ended
+                                                or losses["operator"].expired())
+
+    def watch_vehicle() -> None:
+        while not stop.wait(0.05):
+            if vehicle_gone():
+                stop.set()
+
     watch = transport.watch_alive(keys.alive(cfg.run_id), on_alive)
+    threading.Thread(target=watch_vehicle, daemon=True, name="vehicle-watch").start()
     try:
         stats = run_proxy(proxy, stop)
+        orphaned = not proxy.done.is_set() and losses["vehicle"].expired()
     finally:
         watch.close()
         runner.write_json(run_dir / "netem_stats.json", proxy.stats())
         proxy.close()
     if signals.signum is not None:
         return _interrupted("netem", signals, run_dir)
-    if vehicle.expired():
+    if orphaned:
         print("srpt netem: the vehicle disappeared; the proxy ends", file=sys.stderr)
     print(json.dumps(stats))
     return 0
