@@ -5,6 +5,14 @@ For separate hosts: start the proxy where both sides can reach it, e.g.
 tcp/192.0.2.10:7447`` on the car's host and ``srpt operator --connect …`` on the
 operator's, all with the same ``--config`` (run id, mode, delay, seed). Each node writes
 its log into ``--run-dir`` (default ``<out_dir>/<run_id>``).
+
+Before it opens its session a node checks its part of the configuration
+(:func:`tools.preflight.check_node`); a node with ``--connect`` endpoints waits for one of
+them up to ``zenoh.startup_timeout_s``, then names them. A mistake is one line and exit 2.
+The operator and the proxy end 0.5 s after the vehicle ends or disappears
+(:mod:`common.lifecycle`); the vehicle never ends for a lost peer (it stops safely and
+waits). SIGINT, SIGTERM or SIGHUP stop a node cleanly, exit 130: log flushed, trajectory
+written, its result so far in ``ROLE_result.json`` marked ``"interrupted": true``.
 """
 
 from __future__ import annotations
@@ -59,7 +67,7 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
     ep = dataclasses.replace(ep, listen=tuple(args.listen) if args.listen else ep.listen,
                              connect=tuple(args.connect) if args.connect else ep.connect)
     cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, **{role: ep}))
-    preflight.check_node(cfg, args.role)  # before any session or run folder
+    track = preflight.check_node(cfg, args.role)  # before any session or run folder
     run_dir = args.run_dir or Path(cfg.out_dir) / cfg.run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     if not (run_dir / "config.toml").exists():
@@ -76,7 +84,7 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
         timeout_s = max(timeout_s - (time.monotonic() - t0), 1.0)
         if args.role == "netem":
             return _run_proxy(cfg, transport, run_dir, signals)
-        return _run_node(args.role, cfg, transport, run_dir, timeout_s, signals)
+        return _run_node(args.role, cfg, transport, run_dir, timeout_s, signals, track)
     finally:
         transport.close()
 
@@ -136,13 +144,14 @@ def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals) -> int:
 
 
 def _run_node(role: str, cfg, transport, run_dir: Path, timeout_s: float,
-              signals: StopSignals) -> int:
-    """The vehicle or the operator until its end or a signal."""
+              signals: StopSignals, track=None) -> int:
+    """The vehicle or the operator (on ``track``, None: the run's) until its end or a
+    signal."""
     from common.runtime import run_node
     from tools import runner
 
     make = runner.make_vehicle if role == "vehicle" else runner.make_operator
-    node = make(cfg, transport, run_dir)
+    node = make(cfg, transport, run_dir, track=track)
     try:
         run_node(node, timeout_s, signals.event)  # (a stop mid-run still calls finish())
         interrupted = signals.signum is not None and node.next_tick_us() is not None

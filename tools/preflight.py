@@ -21,10 +21,14 @@ from __future__ import annotations
 
 import errno
 import socket
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from common.config import RunConfig
+
+if TYPE_CHECKING:
+    from common.track import Track
 
 STREAM_PROTOCOLS = ("tcp", "tls", "ws")
 """Zenoh link protocols that listen on a TCP port."""
@@ -45,12 +49,15 @@ def check_links(cfg: RunConfig) -> None:
             raise ValueError(f"{cfg.delay}: {name}: {exc}") from None
 
 
-def check_track(cfg: RunConfig) -> None:
-    """The track file (if any) loads as the nodes will load it."""
-    if cfg.track:
-        from common.track import Track  # (as tools.runner.load_track: scipy, so here)
+def check_track(cfg: RunConfig) -> Track | None:
+    """The track file (if any) loads as the nodes will load it; returns it (None for the
+    default course), for a caller in the same process to use (a surveyed CSV track takes
+    seconds to fit)."""
+    if not cfg.track:
+        return None
+    from common.track import Track  # (as tools.runner.load_track: scipy, so here)
 
-        Track.from_file(cfg.track)
+    return Track.from_file(cfg.track)
 
 
 def _split(ep: str) -> tuple[str, str, int] | None:
@@ -120,10 +127,11 @@ def check_tls(cfg: RunConfig, roles: tuple[str, ...]) -> None:
     cfg.zenoh.check_files(roles)
 
 
-def check_run(cfg: RunConfig) -> None:
-    """Everything ``srpt run`` needs, before it starts a node (all three run here)."""
+def check_run(cfg: RunConfig) -> Track | None:
+    """Everything ``srpt run`` needs, before it starts a node (all three run here);
+    returns the track file's track (None for the default course)."""
     check_links(cfg)
-    check_track(cfg)
+    track = check_track(cfg)
     if cfg.transport == "zenoh":  # (the TLS files: tools.runner.prepare_run)
         if not cfg.zenoh.default_endpoints():  # the defaults get a fresh free port
             z = cfg.zenoh
@@ -136,16 +144,19 @@ def check_run(cfg: RunConfig) -> None:
                 if connect and not ours & set(connect):
                     check_reachable(connect, f"zenoh.{role}.connect (none is a listen "
                                              "endpoint of this run)")
+    return track
 
 
-def check_node(cfg: RunConfig, role: str) -> None:
+def check_node(cfg: RunConfig, role: str) -> Track | None:
     """What the standalone node ``role`` (vehicle, operator, netem) needs, before it opens
-    its session: the links (proxy) or the track (vehicle, operator), its TLS files and
-    its listen endpoints."""
+    its session: the links (proxy) or the track (vehicle, operator: returned, None for
+    the default course), its TLS files and its listen endpoints."""
     section = "proxy" if role == "netem" else role
+    track = None
     if role == "netem":
         check_links(cfg)
     else:
-        check_track(cfg)
+        track = check_track(cfg)
     check_tls(cfg, (section,))
     check_listen(getattr(cfg.zenoh, section).listen, f"--listen or zenoh.{section}.listen")
+    return track

@@ -145,9 +145,11 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None,
-                  telemetry_log: bool = False, stop: threading.Event | None = None) -> dict:
+                  telemetry_log: bool = False, stop: threading.Event | None = None,
+                  track: Track | None = None) -> dict:
     """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too;
-    ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`).
+    ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`; ``track``: the
+    run's track if loaded already).
 
     Returns the nodes' results as :func:`summarize` takes them: ``{"vehicle": ...,
     "operator": ..., "netem": ...}``; if ``stop`` was set before the vehicle's end, the
@@ -159,7 +161,7 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
     bus = InMemoryBus()
     bridge = None
     recorder = _telemetry_recorder(cfg, run_dir, bus.transport()) if telemetry_log else None
-    track = load_track(cfg)  # immutable: one for all in this process
+    track = track or load_track(cfg)  # immutable: one for all in this process
     if viz is not None:  # subscribed before any node publishes; logs from its own thread
         from tools.viz import start_bridge
 
@@ -472,13 +474,13 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     """
     from tools.preflight import check_run
 
-    check_run(cfg)
+    track = check_run(cfg)
     cfg, run_dir = prepare_run(cfg)
     t0 = time.perf_counter()
     results = None
     interrupted = False
     if cfg.transport == "inprocess":
-        results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log, stop)
+        results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log, stop, track)
     else:
         interrupted = run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log,
                                     stop=stop)
