@@ -194,6 +194,26 @@ def test_nothing_listening_at_connect_is_one_line_naming_it(tmp_path):
                    "running and listening there?)"
 
 
+def test_a_peer_that_never_appears_is_one_line(tmp_path):
+    """The proxy is there, the operator never comes: the vehicle gives up, naming it."""
+    ep = f"tcp/127.0.0.1:{runner.free_port()}"
+    sets = ("--set", "zenoh.startup_timeout_s=3.0", "--set", "run_id='lonely'")
+    proxy = subprocess.Popen([sys.executable, "-m", "tools.cli", "netem", "--listen", ep,
+                              *sets, "--run-dir", str(tmp_path / "n")], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        rc, err, wall_s = srpt("vehicle", "--connect", ep, *sets, "--run-dir",
+                               str(tmp_path / "v"))
+    finally:
+        proxy.send_signal(signal.SIGTERM)
+        _, proxy_err = proxy.communicate(timeout=30)
+    print(f"\n[figure] srpt vehicle, no operator, 3 s timeout: exit {rc} after {wall_s:.2f} s")
+    assert rc == 2
+    assert one_line(err) == ("srpt vehicle: error: vehicle: peers ['operator'] did not "
+                             "appear in 3 s")
+    assert proxy.returncode in (0, 130) and "Traceback" not in proxy_err
+
+
 # --- srpt run watches its nodes -----------------------------------------------------------
 def test_first_node_error_ends_the_run_with_that_nodes_message(tmp_path):
     """A node that fails (here the proxy on a link file the check would have refused)

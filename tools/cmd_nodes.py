@@ -23,7 +23,6 @@ import json
 import os
 import sys
 import threading
-import time
 from pathlib import Path
 
 from tools.cli_common import EXIT_INTERRUPTED, LAUNCHER_ENV, StopSignals, add_config_args
@@ -74,14 +73,11 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
         (run_dir / "config.toml").write_text(to_toml(cfg))
     from common.zenoh_transport import ZenohConfig, ZenohTransport
 
-    stop = signals.event
-    timeout_s = cfg.zenoh.startup_timeout_s
-    t0 = time.monotonic()
+    timeout_s = cfg.zenoh.startup_timeout_s  # to reach the proxy, then for the peers
     transport = ZenohTransport(ZenohConfig.for_role(cfg.zenoh, role, cfg.run_id))
     try:
-        if not transport.wait_connected(timeout_s, stop):
+        if not transport.wait_connected(timeout_s, signals.event):
             return _interrupted(args.role, signals, run_dir)
-        timeout_s = max(timeout_s - (time.monotonic() - t0), 1.0)
         if args.role == "netem":
             return _run_proxy(cfg, transport, run_dir, signals)
         return _run_node(args.role, cfg, transport, run_dir, timeout_s, signals, track)
