@@ -224,15 +224,18 @@ SAME_TOL_M, the issue-14 bound; above twice the seed-to-seed range, ≤ 0.015 m,
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "Observation I with the paper's delay: max |dY| in B is 0.353 (srpt-actual), 0.402 "
-    "(set 1), 0.251 m (set 4), spread 0.151 m; without delay 0.081 m (B). Not noise: over "
-    "seeds 1-5 one mode's max |dY| in B varies by <= 0.011 m (<= 0.015 m in any region), "
-    "the spread over the modes is 0.150-0.154 m on every seed. Mechanism: gainV 1.05 (sets "
-    "2-5) makes the EKF's V_x 3.5-3.9 % high in B, the NMPC holds the estimate at V_Ref, the "
-    "car drives 5.81-5.84 m/s in B against 6.00-6.05 (srpt-actual, set 1) and cuts the R8 "
-    "corner less; the 0.5 deg steer bias lowers B's max |dY| as much: set 4 (seed 1, delay) "
-    "0.251 m, without the gain 0.322 m at 6.01 m/s, without the bias 0.319 m, without the "
-    "tilt 0.263 m (diagnostic laps with one source removed, the model unchanged). Set 1 "
-    "with delay is 0.05 m above srpt-actual in B at the same speed: see the delay xfail"))
+    "(set 1), 0.251 m (set 4), spread 0.151 m (0.079 m without delay); seeds 1-5 move one "
+    "mode by <= 0.015 m, so it is systematic. Decomposition (seed 1, B, delay; diagnostic "
+    "laps with one source on, and with the reference placed by the true relative motion "
+    "since its basis, 'perfect window'): set 1's +0.049 m is the EKF's window error (perfect "
+    "window: 0.345 m); in set 4 the window error gives -0.030 m (0.251 against 0.281 m), "
+    "gainV -0.030 m and the 0.5 deg steer bias -0.033 m (perfect window, each alone on set "
+    "1: 0.315 and 0.312 m), the 6 deg tilt 0.000 m. The gain acts through the estimate, not "
+    "the lower speed: srpt-actual at V_Ref/1.038 (5.82 m/s in B, as set 4) gives 0.350 m. "
+    "Not removable by a choice the paper admits: its EKF has no bias states (eq. states), "
+    "its Fig. 16 text keeps the speed bias in the estimate, and giving the true speed to "
+    "the human model's L_ind or to the NMPC moves B the other way (0.266 / 0.396 m "
+    "without delay, set 1 + gain)"))
 def test_noise_sets_hardly_change_srpt_with_delay(srpt_lap, ekf_laps):
     """Observation I: with the paper's delay, srpt-actual, noise set 1 and noise set 4 give
     the same region-wise max |ΔY| to within SAME_TOL_M."""
@@ -243,14 +246,17 @@ def test_noise_sets_hardly_change_srpt_with_delay(srpt_lap, ekf_laps):
 
 
 @pytest.mark.slow
-def test_the_speed_gain_makes_the_ekf_modes_slower_in_b(srpt_lap, ekf_laps, track):
-    """What Observation I's miss is (issue 14): the 1.05 wheel-speed gain of set 4 makes the
-    EKF over-estimate V_x, so the NMPC, holding the estimate at V_Ref, drives the car slower
-    through the R8 corner B and it cuts the corner less. Measured (seed 1, paper delay): EKF
-    V_x / V_x 1.038 on average in B (set 1: 1.001); mean speed in B 5.82 against 6.03 m/s
-    (srpt-actual); max |ΔY| in B 0.251 against 0.353 m (with the gain removed from set 4
-    in a diagnostic lap: 6.01 m/s and 0.322 m; the steer bias accounts for as much again)."""
-    s_act, traj_act = srpt_lap
+def test_the_speed_gain_acts_through_the_estimate_not_the_speed(out_dir, plant, srpt_lap,
+                                                                  ekf_laps, track):
+    """Part of Observation I's miss (issue 14): the 1.05 wheel-speed gain of set 4 makes the
+    EKF over-estimate V_x, the NMPC holds the estimate at V_Ref and the car is slower in the
+    R8 corner B, where max |ΔY| is lower. The lower speed is not why: srpt-actual driven at
+    V_Ref / 1.038, as slow in B, keeps its max |ΔY| there. Measured (seed 1, paper delay):
+    EKF V_x / V_x 1.038 in B (set 1: 1.001); mean speed in B 5.83 (set 4), 5.82 (srpt-actual
+    at 21.19 km/h) and 6.03 m/s (srpt-actual at 22 km/h); max |ΔY| in B 0.251, 0.350 and
+    0.353 m. What lowers set 4's B is the estimate the loop runs on: the gain alone on set 1
+    takes 0.04 m off (0.315 against 0.345 m with the reference placed by the true motion)."""
+    s_act, _ = srpt_lap
     s4, traj4 = ekf_laps[(4, "paper")]
     s1, traj1 = ekf_laps[(1, "paper")]
     b4, b1 = region_mask(track, traj4, "B"), region_mask(track, traj1, "B")
@@ -258,17 +264,80 @@ def test_the_speed_gain_makes_the_ekf_modes_slower_in_b(srpt_lap, ekf_laps, trac
     assert abs(np.mean(traj1["est_speed_mps"][b1] / traj1["speed_mps"][b1]) - 1.0) < 0.005
     assert s4["regions"]["B"]["v_mean_mps"] < 0.975 * s_act["regions"]["B"]["v_mean_mps"]
     assert s4["regions"]["B"]["dy_max_m"] < s_act["regions"]["B"]["dy_max_m"] - 0.05
+    slow, _ = lap(out_dir, plant, overrides=["operator.reference_frame=global",
+                                             f"vehicle.speed_kph={22 / 1.038!r}"])
+    assert slow["regions"]["B"]["v_mean_mps"] <= s4["regions"]["B"]["v_mean_mps"] + 0.02
+    assert slow["regions"]["B"]["dy_max_m"] == pytest.approx(
+        s_act["regions"]["B"]["dy_max_m"], abs=0.01)
+
+
+def reference_shift_m(traj, lag: int, lead: int) -> tuple[np.ndarray, np.ndarray]:
+    """(tick k, lateral error in m at k) of a reference placed through the vehicle's estimate
+    (paper §5A, eq. humanModelPredictedStates): a point fixed to the pose of tick k − lag
+    (the basis), here the car's own position ``lead`` ticks after the basis (where the
+    reference leads it), seen from the estimated pose at k against the actual pose at k.
+    The EKF's relative-pose error over ``lag`` ticks, with its heading error acting on the
+    ~8 m lever; positive = to the car's left."""
+    n = len(traj["t_s"])
+    k = np.arange(lag, n - lead + lag)
+    b = k - lag
+
+    def seen_from_k(x, y, psi):
+        c, s = np.cos(psi[k]), np.sin(psi[k])
+        bx, by = x[b] - x[k], y[b] - y[k]  # the basis in the frame of k
+        bx, by = c * bx + s * by, -s * bx + c * by
+        cb, sb = np.cos(psi[b] - psi[k]), np.sin(psi[b] - psi[k])
+        ca, sa = np.cos(psi_a[b]), np.sin(psi_a[b])  # the point, fixed to the actual basis
+        px, py = x_a[b + lead] - x_a[b], y_a[b + lead] - y_a[b]
+        px, py = ca * px + sa * py, -sa * px + ca * py
+        return by + sb * px + cb * py
+
+    x_a, y_a, psi_a = traj["x_m"], traj["y_m"], traj["yaw_rad"]
+    est = seen_from_k(traj["est_x_m"], traj["est_y_m"], traj["est_yaw_rad"])
+    return k, est - seen_from_k(x_a, y_a, psi_a)
+
+
+@pytest.mark.slow
+def test_the_ekf_window_error_moves_the_delayed_reference_outward_in_b_and_d(ekf_laps, track):
+    """The mechanism of the delay xfail below: the vehicle places each reference through its
+    estimate's motion since the basis state (paper §5A). In the low-μ corners B (R8, μ 0.7)
+    and D (R10, μ 0.5) the tyres run at 0.65–0.78 of their linear stiffness at the peak, the
+    EKF's linear model does not know it (mean β error at the peak −0.9° in B, +0.7° in D,
+    set 1), and over the ~0.27 s round trip the reference moves outward, the way the car
+    already runs wide. Measured, set 1, seed 1, paper delay, 27-tick window: mean shift B
+    +0.023, D −0.021 m (max 0.083, 0.057 m); A, C, E, F, H within ±0.003 m; with a 3-tick
+    window (the ~30 ms of --delay none) B +0.002, D −0.002 m."""
+    _, traj = ekf_laps[(1, "paper")]
+    idx = track.region_index(traj["s_m"])
+    names = [r.name for r in track.regions]
+    lead = int(round(1.27 * 100))  # L_ind / V_x = τ + Δt_Horizon ≈ 1.27 s at 100 Hz
+    for lag, tol_corner, tol_rest in ((27, None, 0.005), (3, 0.004, 0.004)):
+        k, e = reference_shift_m(traj, lag, lead)
+        mean = {n: float(np.mean(e[idx[k] == i])) for i, n in enumerate(names)}
+        for n in "ACEFH":
+            assert abs(mean[n]) < tol_rest, (lag, n, mean[n])
+        for n in "BD":
+            m = idx == names.index(n)
+            peak = traj["dy_m"][m][np.argmax(np.abs(traj["dy_m"][m]))]  # the car runs wide
+            if tol_corner is None:
+                assert np.sign(mean[n]) == np.sign(peak) and abs(mean[n]) > 0.015, (n, mean)
+            else:
+                assert abs(mean[n]) < tol_corner, (lag, n, mean[n])
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "Observation III, second half, on the EKF: noise set 1, seed 1, max |dY| with the "
-    "paper's delay - without: B +0.051, D +0.059 m (0.349 -> 0.408). Not noise: seeds 1-5 "
-    "give +0.049..+0.059 m in D for set 1 and +0.058..+0.088 m for sets 2-5 (the largest, "
-    "set 5), the seed range of one mode's max |dY| in D is <= 0.015 m; srpt-actual changes "
-    "by -0.007..+0.007 m in D (<= 0.023 m anywhere). So the delay adds ~0.05-0.09 m in D "
-    "only when the car runs on its estimate; the EKF's 0.3 s window error dy in D is "
-    "0.040-0.062 m (sets 1-5), the same size, a candidate cause not yet shown"))
+    "Observation III, second half, on the EKF: set 1, seed 1, max |dY| with the paper's "
+    "delay - without: B +0.051, D +0.059 m; seeds 1-5 +0.049..+0.059 m in D (sets 2-5 up "
+    "to +0.088); srpt-actual <= 0.023 m anywhere. Cause shown: the EKF's relative-pose "
+    "error over the round trip moves the reference outward in the low-mu corners (test "
+    "above). It scales with the round trip (constant 0.10/0.20/0.27 s: D +0.025/+0.048/"
+    "+0.064 m; srpt-actual at 0.27 s +0.007) and goes with the reference placed by the true "
+    "motion since its basis (seeds 1-5: B +0.002..+0.010, D -0.003..+0.010 m; set 5 D "
+    "+0.010). Not removable by a choice the paper admits: re-tuning Q by the paper's own "
+    "procedure (srpt tune-q) removes it (B +0.005, D +0.019 after 80 iterations) but its "
+    "converged optimum (J 0.0207 -> 0.0056) leaves beta errors of 12-24 deg, so which Q "
+    "would be arbitrary; mu 1 in B and D halves it (B +0.036, D +0.033)"))
 def test_delay_hardly_changes_srpt_on_the_ekf(ekf_laps):
     """Observation III, second half, srpt-ekf noise set 1: with the paper's delay ≈ without
     (region-wise max |ΔY| within SAME_TOL_M)."""
