@@ -315,3 +315,19 @@ def test_hardly_changes_claims_share_one_criterion():
     assert "holds if ≤ 0.120 m = max(0.05 m, 2 × seed-to-seed range 0.060 m)" in text
     assert _verdict(text, obs1) == "holds"  # seed means 0.38 against 0.29: 0.09 m
     assert _verdict(text, obs3) == "holds"  # seed 2 of srpt-actual: 0.06 m
+
+
+def test_the_delay_claim_is_also_judged_on_actual_states_alone():
+    """Obs III's delay claim has a second row for srpt-actual alone, so that a miss that only
+    the EKF modes make (their window error, README) shows as such."""
+    from tools.reports.paper import claims_markdown
+
+    obs3 = "Obs III: SRPT with delay ≈ SRPT without"
+    actual = (obs3 + ", on actual states (srpt-actual; the EKF modes add their window "
+              "error, README)")
+    rows = [_claim_row("srpt-actual", None, d, 1, 0.35) for d in ("none", "paper")] + \
+        [_claim_row("srpt-ekf", 1, d, 1, b) for d, b in (("none", 0.35), ("paper", 0.41))]
+    text = claims_markdown(rows)
+    assert _verdict(text, obs3) == "does not hold" and "srpt-ekf n1, B" in _row(text, obs3)[1]
+    assert _verdict(text, actual) == "holds" and "0.000 m (srpt-actual, " in _row(text, actual)[1]
+    assert actual not in claims_markdown(rows[2:])  # no srpt-actual rows: no such claim

@@ -323,6 +323,22 @@ def _spread_of(rows: list[dict], region: str) -> float:
     return max(means) - min(means) if means else math.nan
 
 
+def _largest_delay_change(rows: list[dict], regions: list[str]) -> tuple | None:
+    """(change, region, mode name) of the largest |max |ΔY| with the paper's delay − without|
+    over the runs of ``rows`` that have a twin (same mode, noise set, seed) with no delay."""
+    sn, sp = _rows(rows, delay="none"), _rows(rows, delay="paper")
+    diffs = []
+    for r in sp:
+        twin = [q for q in sn if (q["mode"], q["noise_set"], q.get("seed")) ==
+                (r["mode"], r["noise_set"], r.get("seed"))]
+        if twin:
+            diffs += [(abs(r[f"{g}_dy_max_m"] - twin[0][f"{g}_dy_max_m"]), g, _name(
+                r["mode"], r["noise_set"])) for g in regions
+                if isinstance(r.get(f"{g}_dy_max_m"), float)
+                and isinstance(twin[0].get(f"{g}_dy_max_m"), float)]
+    return max(diffs, default=None)
+
+
 def claims_markdown(rows: list[dict], k1_sweep: str | Path | None = None) -> str:
     """``## Paper claims against ours``: each claim, our number, a verdict (from the rows of
     :func:`tools.experiment.result_row`, seed by seed as given).
@@ -376,22 +392,16 @@ def claims_markdown(rows: list[dict], k1_sweep: str | Path | None = None) -> str
             add(f"Obs III: SRPT slightly worse than the driver in G (delay {d})",
                 f"max abs(ΔY) in G: driver {rng(lv)} m, SRPT {rng(sv)} m",
                 (min(sv) > max(lv)) if lv and sv else None)
-    sn, sp = _rows(srpt, delay="none"), _rows(srpt, delay="paper")
-    if sn and sp:
-        diffs = []
-        for r in sp:
-            twin = [q for q in sn if (q["mode"], q["noise_set"], q.get("seed")) ==
-                    (r["mode"], r["noise_set"], r.get("seed"))]
-            if twin:
-                diffs += [(abs(r[f"{g}_dy_max_m"] - twin[0][f"{g}_dy_max_m"]), g, _name(
-                    r["mode"], r["noise_set"])) for g in regions
-                    if isinstance(r.get(f"{g}_dy_max_m"), float)
-                    and isinstance(twin[0].get(f"{g}_dy_max_m"), float)]
-        worst = max(diffs, default=None)
-        add("Obs III: SRPT with delay ≈ SRPT without",
-            f"largest change of a region's max abs(ΔY): {worst[0]:.3f} m ({worst[2]}, "
-            f"{worst[1]}); {crit}" if worst else "–",
-            worst[0] <= tol if worst else None)
+    for claim, modes in (("Obs III: SRPT with delay ≈ SRPT without", None),
+                         ("Obs III: SRPT with delay ≈ SRPT without, on actual states "
+                          "(srpt-actual; the EKF modes add their window error, README)",
+                          "srpt-actual")):
+        sub = _rows(srpt, modes)
+        if _rows(sub, delay="none") and _rows(sub, delay="paper"):
+            worst = _largest_delay_change(sub, regions)
+            add(claim, f"largest change of a region's max abs(ΔY): {worst[0]:.3f} m "
+                f"({worst[2]}, {worst[1]}); {crit}" if worst else "–",
+                worst[0] <= tol if worst else None)
     hv = _vals(_rows(rows, "srpt-actual"), "H_v_mean_mps")
     if hv:
         add("speed modulation, especially in H (Fig. 13)",
