@@ -337,7 +337,7 @@ def test_the_ekf_window_error_moves_the_delayed_reference_outward_in_b_and_d(ekf
     "+0.010). Not removable by a choice the paper admits: re-tuning Q by the paper's own "
     "procedure (srpt tune-q) removes it (B +0.005, D +0.019 after 80 iterations) but its "
     "converged optimum (J 0.0207 -> 0.0056) leaves beta errors of 12-24 deg, so which Q "
-    "would be arbitrary; mu 1 in B and D halves it (B +0.036, D +0.033)"))
+    "would be arbitrary; with mu 1 in B and D it shrinks to B +0.036, D +0.033 m"))
 def test_delay_hardly_changes_srpt_on_the_ekf(ekf_laps):
     """Observation III, second half, srpt-ekf noise set 1: with the paper's delay ≈ without
     (region-wise max |ΔY| within SAME_TOL_M)."""
