@@ -166,14 +166,15 @@ def test_building_and_projecting_on_the_track_needs_no_scipy():
 
 
 def test_the_launcher_starts_the_node_processes_before_heavy_imports(tmp_path):
-    """``srpt run`` over Zenoh spawns its three node processes before it imports numpy,
-    casadi or zenoh (the report's table is formatted after the run), so their start-up is
-    not delayed by imports the launcher does not need."""
+    """``srpt run`` over Zenoh spawns its three node processes before it imports casadi,
+    zenoh or the track (the report's table is formatted after the run; numpy is there for
+    the preflight's link models), so their start-up is not delayed by what the launcher
+    does not need."""
+    heavy = ("casadi", "zenoh", "scipy", "common.track", "common.metrics")
     code = ("import subprocess, sys, tools.cli\n"
             "class Spawned(Exception): pass\n"
             "def popen(*a, **k):\n"
-            "    print(' '.join(m for m in ('numpy', 'casadi', 'zenoh', 'scipy') "
-            "if m in sys.modules) or 'none')\n"
+            f"    print(' '.join(m for m in {heavy!r} if m in sys.modules) or 'none')\n"
             "    raise Spawned\n"
             "subprocess.Popen = popen\n"
             "try:\n"
