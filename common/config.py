@@ -271,6 +271,55 @@ class ZenohSettings:
 
 
 @dataclass(frozen=True)
+class AuthSettings:
+    """Message authentication and freshness (``common.auth``; WIRE_FORMAT.md §8).
+
+    The keys never go into a run file: ``key_file`` names a key file (``srpt keys init``,
+    mode 0600), else ``$SRPT_KEYS`` holds one; ``srpt run`` without either makes a fresh
+    secret for the run and hands each node its keys through the environment."""
+
+    key_file: str = ""
+    """Key file (``srpt keys init PATH``); empty = ``$SRPT_KEYS`` or, for ``srpt run``, a
+    secret made for the run."""
+    replay_window: int = 1024
+    """Sequence numbers a receiver remembers per sender (a message older than the newest by
+    this many is rejected; the proxy's reordering must stay within it)."""
+    max_future_s: float = 2.0
+    """A message stamped later than the receiver's clock plus this is rejected, s (wall
+    clock: the hosts' allowed clock skew; virtual: the sender's lead over the receiver's
+    known inputs)."""
+    max_age_s: float = 30.0
+    """A message stamped earlier than the receiver's clock minus this is rejected, s (must
+    exceed the link's largest delay plus the skew)."""
+    heartbeat_period_s: float = 0.25
+    """Each node's (and the proxy's) authenticated heartbeat, every this many seconds of
+    wall time."""
+    heartbeat_timeout_s: float = 5.0
+    """A peer whose heartbeats stopped this long ago is lost, even if a liveliness token
+    under its name is still there, s."""
+
+    def __post_init__(self):
+        _positive(self, "max_future_s", "max_age_s", "heartbeat_period_s",
+                  "heartbeat_timeout_s")
+        if not (isinstance(self.replay_window, int) and 16 <= self.replay_window <= 65536):
+            raise ValueError(f"auth.replay_window must be 16..65536, got "
+                             f"{self.replay_window!r}")
+        if self.heartbeat_timeout_s < 2 * self.heartbeat_period_s:
+            raise ValueError("auth.heartbeat_timeout_s must be at least twice "
+                             "auth.heartbeat_period_s")
+
+    def policy(self):
+        """The :class:`common.auth.Policy` of these settings."""
+        from common.auth import Policy
+
+        return Policy(replay_window=self.replay_window,
+                      max_future_us=round(self.max_future_s * 1e6),
+                      max_age_us=round(self.max_age_s * 1e6),
+                      heartbeat_period_s=self.heartbeat_period_s,
+                      heartbeat_timeout_s=self.heartbeat_timeout_s)
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """Everything a run needs; the same file configures all three nodes."""
 
@@ -299,6 +348,7 @@ class RunConfig:
     vehicle: VehicleNodeConfig = field(default_factory=VehicleNodeConfig)
     operator: OperatorNodeConfig = field(default_factory=OperatorNodeConfig)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    auth: AuthSettings = field(default_factory=AuthSettings)
 
     def __post_init__(self):
         check_chunk(self.run_id, "run_id")

@@ -1,4 +1,4 @@
-"""Typed messages and their msgpack codec (schema version 2), on msgspec.
+"""Typed messages and their msgpack codec (schema version 3), on msgspec.
 
 Every message is a msgpack map with ``"type"`` (the message type, the msgspec tag),
 ``"v"`` (schema version) and the fields of its :class:`msgspec.Struct` below; every message
@@ -19,6 +19,11 @@ can be published.
 
 The delay proxy never rewrites a message: it wraps the original bytes in a
 :class:`Delivery` frame that adds the intended delivery time, like a network would.
+
+On the wire (schema 3) every message a node sends is followed by authentication tags
+(:mod:`common.auth`): the bytes this module encodes and decodes are the message *body*;
+a frame, clock or heartbeat the proxy relays carries an original body in ``payload`` and
+its end-to-end tag in ``payload_tag``.
 """
 
 from __future__ import annotations
@@ -30,11 +35,13 @@ from typing import Annotated, Any, ClassVar, Literal
 import msgspec
 from msgspec import Meta
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 MAX_MESSAGE_BYTES = 65536
 """Largest accepted encoded message, bytes; a delivery frame, which wraps one, may be up to
 ``FRAME_BYTES`` larger."""
 FRAME_BYTES = 1024
+TAG_BYTES = 16
+"""Length of one authentication tag (:mod:`common.auth`)."""
 
 _I64 = 2**63 - 1
 _T_MAX_US = 2**62
@@ -96,7 +103,7 @@ class Message(msgspec.Struct, metaclass=_MessageMeta, frozen=True, kw_only=True,
 
     TYPE: ClassVar[str] = ""
     __construct_defaults__: ClassVar[dict[str, Any]] = {"v": SCHEMA_VERSION}
-    v: Literal[2]  # = SCHEMA_VERSION
+    v: Literal[3]  # = SCHEMA_VERSION
     sender: Sender
     seq: Seq
     t_send_us: Annotated[TimeUs, Meta(description="send time on the sender's clock, µs")]
@@ -175,12 +182,38 @@ class Clock(Message, tag="clock", kw_only=True):
     carries the promise in its own ``next_send_us``). Forwarded by the proxy with
     ``horizon_us`` set: every delivery due before ``horizon_us`` has already been
     forwarded (a carried promise reaches the receiver as a frame's ``horizon_us``, or in a
-    clock when no copy is forwarded). ``final``: the stream has ended.
+    clock when no copy is forwarded). ``final``: the stream has ended. The proxy's clock
+    carries, in ``payload``, the origin's sealed message that made the promise, so that
+    the receiver takes promises and ends only from the stream's owner.
     """
 
+    __construct_defaults__: ClassVar[dict[str, Any]] = {"v": SCHEMA_VERSION, "payload": b"",
+                                                        "payload_tag": b""}
     next_send_us: TimeUs
     horizon_us: _int(-_T_MAX_US, _T_MAX_US, "set by the proxy; -1 from the origin")
     final: bool
+    payload: Annotated[bytes, Meta(max_length=MAX_MESSAGE_BYTES,
+                                   description="from the proxy: the origin's encoded message "
+                                   "(clock or data) whose promise this forwards; empty from "
+                                   "the origin")]
+    payload_tag: Annotated[bytes, Meta(max_length=TAG_BYTES, description="from the proxy: "
+                                       "the end-to-end tag of payload; empty from the origin")]
+
+
+class Heartbeat(Message, tag="heartbeat", kw_only=True):
+    """Authenticated sign of life, a few times a second on its own stream (wall time).
+
+    From a node: ``payload`` empty. The proxy relays a node's heartbeat (with its
+    end-to-end tag) in ``payload`` of its own, and sends its own with it empty. A peer is
+    alive while its liveliness token is there *and* its heartbeats keep arriving.
+    """
+
+    __construct_defaults__: ClassVar[dict[str, Any]] = {"v": SCHEMA_VERSION, "payload": b"",
+                                                        "payload_tag": b""}
+    payload: Annotated[bytes, Meta(max_length=1024, description="from the proxy: the "
+                                   "relayed node's encoded heartbeat; else empty")]
+    payload_tag: Annotated[bytes, Meta(max_length=TAG_BYTES, description="from the proxy: "
+                                       "the end-to-end tag of payload; else empty")]
 
 
 class Telemetry(Message, tag="telemetry", kw_only=True):
@@ -213,12 +246,16 @@ class Delivery(Message, tag="delivery", kw_only=True):
     copy: _int(0, 16, "0 original, 1.. duplicates")
     payload: Annotated[bytes, Meta(max_length=MAX_MESSAGE_BYTES,
                                    description="the original encoded message")]
+    payload_tag: Annotated[bytes, Meta(min_length=TAG_BYTES, max_length=TAG_BYTES,
+                                       description="its end-to-end tag, as the sender "
+                                       "sealed it")]
     horizon_us: _int(-_T_MAX_US, _T_MAX_US, "virtual clock: as Clock.horizon_us, for the "
                      "promise the wrapped message carried (on its last copy); -1: none")
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {}
-for _cls in (VehicleState, ReferencePose, SteerCommand, Clock, Telemetry, Event, Delivery):
+for _cls in (VehicleState, ReferencePose, SteerCommand, Clock, Telemetry, Event, Delivery,
+             Heartbeat):
     _cls.TYPE = _cls.__struct_config__.tag
     MESSAGE_TYPES[_cls.TYPE] = _cls
 
@@ -240,7 +277,8 @@ def _enc_hook(obj):
 
 _ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 _DECODER = msgspec.msgpack.Decoder(
-    VehicleState | ReferencePose | SteerCommand | Clock | Telemetry | Event | Delivery)
+    VehicleState | ReferencePose | SteerCommand | Clock | Telemetry | Event | Delivery
+    | Heartbeat)
 _FIELDS_RAW = msgspec.msgpack.Decoder(dict[str, msgspec.Raw])
 
 
@@ -301,7 +339,8 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
     except RecursionError:  # msgspec skips an unknown value recursively
         raise DecodeError("not a valid msgpack message: nested too deeply") from None
     cls = type(msg)
-    if nbytes > MAX_MESSAGE_BYTES and cls is not Delivery:  # else no frame could wrap it
+    if nbytes > MAX_MESSAGE_BYTES and cls is not Delivery and cls is not Clock:  # else no
+        # frame could wrap it (a proxy's clock may carry a maximal data message)
         raise DecodeError(f"{msg.TYPE}: message of {nbytes} bytes exceeds the limit of "
                           f"{MAX_MESSAGE_BYTES}")
     # msgspec keeps the last copy of a repeated key; every field is required and none

@@ -30,12 +30,14 @@ import msgpack
 import msgspec
 
 from common import keys
+from common.auth import Auth, AuthError, ReplayWindow
 from common.clock import RunClock
 from common.messages import (
     Clock,
     DecodeError,
     Delivery,
     Event,
+    Heartbeat,
     Message,
     Telemetry,
     decode,
@@ -44,8 +46,8 @@ from common.messages import (
 from common.sync import NEVER, Horizon, Promise, due, ready, released
 from common.transport import Handle, Transport
 
-__all__ = ["NEVER", "Delivered", "Endpoint", "Inbox", "Node", "Outbox", "PeerWatch", "RunLog",
-           "read_log", "run_node", "run_virtual_inprocess"]
+__all__ = ["NEVER", "Beats", "Delivered", "Endpoint", "Inbox", "Node", "Outbox", "PeerWatch",
+           "RunLog", "read_log", "run_node", "run_virtual_inprocess"]
 
 
 @dataclass(order=True)
@@ -170,8 +172,12 @@ class Outbox:
     """
 
     def __init__(self, transport: Transport, run_id: str, direction: str, sender: str,
-                 log: RunLog, hold_for_promise: bool = False):
+                 log: RunLog, auth: Auth, hold_for_promise: bool = False):
         self.hold_for_promise = hold_for_promise
+        self._e2e = auth.sealer(f"e2e/{direction}")
+        self._hop = auth.sealer(f"hop/{direction}")
+        self._heartbeat_key = keys.stream(run_id, direction, keys.TX, Heartbeat.TYPE)
+        self._heartbeat_seq = 0
         self._held: Message | None = None
         self.transport = transport
         self.run_id = run_id
@@ -215,15 +221,20 @@ class Outbox:
         if held is not None:
             self.publish(held)
 
+    def seal(self, body: bytes) -> bytes:
+        """``body || end-to-end tag || hop tag`` (:mod:`common.auth`)."""
+        e2e, hop = self._e2e, self._hop
+        return hop.seal(e2e.seal(body))
+
     def publish(self, msg: Message) -> None:
-        """Encode, log and publish ``msg`` now."""
+        """Encode, log, seal and publish ``msg`` now (the log holds the body)."""
         mtype = msg.TYPE
         key = self._keys.get(mtype)
         if key is None:
             key = self._keys[mtype] = keys.stream(self.run_id, self.direction, keys.TX, mtype)
         data = encode(msg)
         self.log.write(msg.t_send_us, "tx", key, data)
-        self.transport.publish(key, data)
+        self.transport.publish(key, self._hop.seal(self._e2e.seal(data)))
         if mtype == "clock":
             self.clocks += 1
         else:
@@ -234,6 +245,13 @@ class Outbox:
         self.publish(self.promise.clock(self.sender, self.next_seq(), t_us, next_send_us,
                                         final))
 
+    def heartbeat(self, t_us: int) -> None:
+        """Publish a heartbeat (its own sequence, not logged: it follows wall time)."""
+        seq = self._heartbeat_seq
+        self._heartbeat_seq += 1
+        body = encode(Heartbeat(sender=self.sender, seq=seq, t_send_us=t_us))
+        self.transport.publish(self._heartbeat_key, self.seal(body))
+
 
 class Inbox:
     """Deliveries arriving from the proxy on one direction, and its horizon.
@@ -241,11 +259,21 @@ class Inbox:
     ``depends_on``: the peers whose loss releases a wait on this inbox (the sending node
     and the proxy between), given by the node; ``by_time_stamp``: a conservative clock,
     whose ticks take only the deliveries due before them.
+
+    Every sample must be sealed by the proxy (``proxy/<direction>`` key) and carry an
+    original message with its sender's end-to-end tag (``e2e/<direction>``), fresh by
+    ``auth.policy``: each proxy frame once (its ``seq`` in a replay window), each origin
+    message's ``seq`` once per sender (checked when taken, in delivery order, so that the
+    first-delivered copy of a duplicated message is the one applied and the others are
+    counted in :attr:`duplicates`), its ``t_send_us`` within the time bounds. A clock's
+    promise and end count only as the origin's message inside it says (ownership).
+    Anything else is rejected, counted by reason and logged, never applied.
     """
 
     def __init__(self, direction: str, log: RunLog, now_us: Callable[[], int],
-                 wake: threading.Condition, accept: tuple[type[Message], ...],
-                 depends_on: tuple[str, ...] = (), by_time_stamp: bool = True):
+                 wake: threading.Condition, accept: tuple[type[Message], ...], auth: Auth,
+                 depends_on: tuple[str, ...] = (), by_time_stamp: bool = True,
+                 beats: Beats | None = None):
         self.direction = direction
         self.log = log
         self.now_us = now_us
@@ -258,9 +286,18 @@ class Inbox:
         self.horizon = Horizon()
         self.delivered = 0
         self.rejected = 0
+        self.duplicates = 0
         self.reject_reasons: dict[str, int] = {}
         self.on_reject: Callable[[str], None] | None = None
         """Called with a reason for the first rejections (then every 100th)."""
+        self.beats = beats
+        self._proxy = auth.sealer(f"proxy/{direction}")
+        self._e2e = auth.sealer(f"e2e/{direction}")
+        self.policy = policy = auth.policy
+        self._window_size = policy.replay_window
+        self._frames = ReplayWindow(policy.replay_window)  # the proxy's frames and clocks
+        self._origins: dict[str, ReplayWindow] = {}  # per origin sender: its messages
+        self._beat_windows: dict[str, ReplayWindow] = {}  # per sender: heartbeats
 
     @property
     def final(self) -> bool:
@@ -271,26 +308,50 @@ class Inbox:
     def horizon_us(self) -> int:
         return self.horizon.horizon_us
 
+    def _window(self, table: dict[str, ReplayWindow], sender: str) -> ReplayWindow:
+        w = table.get(sender)
+        if w is None:
+            w = table[sender] = ReplayWindow(self._window_size)
+        return w
+
+    def _fresh(self, msg: Message, t_us: int) -> None:
+        """Time bounds of an origin message: the receiver's clock (wall) or, virtual,
+        how far its inputs are known (its tick or its horizon, the later)."""
+        now = t_us
+        if self.by_time_stamp and self.horizon.horizon_us > now:
+            now = self.horizon.horizon_us
+        self.policy.check_time(msg.t_send_us, now)
+
     def on_sample(self, key: str, payload: bytes) -> None:
-        """Transport callback: decode, validate, queue (never raises)."""
+        """Transport callback: open, decode, verify, queue (never raises)."""
         t = self.now_us()
         try:
-            frame = decode(payload)
-            if isinstance(frame, Clock):
-                self.log.write(t, "rx", key, payload)
-                with self.wake:
-                    self.horizon.on_clock(frame)
-                    self.wake.notify_all()
+            body = self._proxy.open(payload)
+            frame = decode(body)
+            cls = type(frame)
+            if cls is Heartbeat:
+                self._on_heartbeat(frame)
                 return
-            if not isinstance(frame, Delivery):
+            seen = self._frames.check(frame.seq)
+            if seen is not None:
+                raise AuthError(seen, f"{frame.TYPE} frame seq {frame.seq} of {frame.sender}")
+            if cls is Clock:
+                self._on_clock(t, key, body, frame)
+                return
+            if cls is not Delivery:
                 raise DecodeError(f"expected a delivery frame on {key}, got {frame.TYPE}")
+            self._e2e.check(frame.payload, frame.payload_tag)
             msg = decode(frame.payload)
             if not isinstance(msg, self.accept):
                 raise DecodeError(f"{msg.TYPE} not accepted on the {self.direction}link")
-        except DecodeError as exc:
-            self._reject(t, str(exc), payload)
+            self._fresh(msg, t)
+            if frame.horizon_us >= 0 and not 0 <= msg.next_send_us <= frame.horizon_us:
+                raise AuthError("owner", f"frame horizon {frame.horizon_us} for a promise "
+                                f"{msg.next_send_us} of {msg.sender}")
+        except (DecodeError, AuthError) as exc:
+            self._reject(t, exc, payload)
             return
-        self.log.write(t, "rx", key, payload)
+        self.log.write(t, "rx", key, body)
         with self._lock:
             self.pending.append(Delivered(frame.t_deliver_us, frame.copy, msg.seq, msg,
                                           frame.delay_us, t))
@@ -298,19 +359,67 @@ class Inbox:
             self.horizon.on_delivery(frame)
             self.wake.notify_all()
 
-    def _reject(self, t_us: int, reason: str, payload: bytes) -> None:
+    def _on_clock(self, t: int, key: str, body: bytes, frame: Clock) -> None:
+        """The proxy's clock: its promise and end count only as the origin's message says."""
+        if not frame.payload:
+            raise AuthError("owner", f"clock of {frame.sender} without the origin's message")
+        self._e2e.check(frame.payload, frame.payload_tag)
+        origin = decode(frame.payload)
+        if isinstance(origin, Clock):
+            final = origin.final
+            seen = self._window(self._origins, origin.sender).check(origin.seq)
+            if seen is not None:
+                raise AuthError(seen, f"clock seq {origin.seq} of {origin.sender}")
+        elif isinstance(origin, self.accept):  # a promise carried by a message not forwarded
+            final = False
+        else:
+            raise DecodeError(f"{origin.TYPE} not accepted on the {self.direction}link")
+        if frame.next_send_us != origin.next_send_us or frame.final != final or (
+                frame.horizon_us < origin.next_send_us):
+            raise AuthError("owner", f"clock of {frame.sender} does not say what "
+                            f"{origin.sender}'s message says")
+        if not final:
+            self._fresh(origin, t)
+        self.log.write(t, "rx", key, body)
+        with self.wake:
+            self.horizon.on_clock(frame)
+            self.wake.notify_all()
+
+    def _on_heartbeat(self, frame: Heartbeat) -> None:
+        """A heartbeat of the proxy (empty payload) or one it relays (the sender's, with
+        its end-to-end tag): each sender's in order, once."""
+        seen = self._window(self._beat_windows, "/" + frame.sender).check(frame.seq)
+        if seen is not None:
+            raise AuthError(seen, f"heartbeat seq {frame.seq} of {frame.sender}")
+        if not frame.payload:
+            if self.beats is not None:
+                self.beats.beat(frame.sender, e2e=False)
+            return
+        self._e2e.check(frame.payload, frame.payload_tag)
+        hb = decode(frame.payload)
+        if type(hb) is not Heartbeat or hb.payload:
+            raise DecodeError(f"a relayed heartbeat must be a bare heartbeat, got {hb.TYPE}")
+        seen = self._window(self._beat_windows, hb.sender).check(hb.seq)
+        if seen is not None:
+            raise AuthError(seen, f"heartbeat seq {hb.seq} of {hb.sender}")
+        if self.beats is not None:
+            self.beats.beat(frame.sender, e2e=False)
+            self.beats.beat(hb.sender, e2e=True)
+
+    def _reject(self, t_us: int, exc: Exception, payload: bytes) -> None:
+        reason = str(exc)
         self.log.write(t_us, "rej", reason[:200], payload[:256])
+        short = exc.reason if isinstance(exc, AuthError) else reason.split(":")[0][:60]
         with self.wake:
             self.rejected += 1
             n = self.rejected
-            short = reason.split(":")[0][:60]
             self.reject_reasons[short] = self.reject_reasons.get(short, 0) + 1
         if self.on_reject is not None and (n <= 10 or n % 100 == 0):  # no event flood
             self.on_reject(f"rejected #{n} on the {self.direction}link: {reason}")
 
     def take(self, t_us: int) -> list[Delivered]:
         """Deliveries for a tick at ``t_us``, sorted (the caller holds ``wake``): those due
-        before it (by time stamp), or all that have arrived."""
+        before it (by time stamp), or all that have arrived; each origin message once."""
         pending = self.pending
         if not pending:
             return []
@@ -319,33 +428,102 @@ class Inbox:
         else:
             now, self.pending = pending, []
         now.sort()
-        return now
+        out = []
+        origins = self._origins
+        for d in now:
+            msg = d.msg
+            w = origins.get(msg.sender) or self._window(origins, msg.sender)
+            seen = w.check(msg.seq)
+            if seen is None:
+                out.append(d)
+            elif seen == "replay":  # a second frame of it, which only the proxy can make
+                self.duplicates += 1
+            else:
+                self._reject(d.t_arrive_us, AuthError(seen, f"{msg.TYPE} seq {msg.seq} of "
+                                                      f"{msg.sender}"), encode(msg))
+        return out
+
+    def rejections(self) -> dict[str, int]:
+        """Rejections by reason, and ``duplicate``: copies the proxy made, not applied."""
+        out = dict(self.reject_reasons)
+        if self.duplicates:
+            out["duplicate"] = self.duplicates
+        return out
+
+
+class Beats:
+    """When each peer's last authenticated heartbeat arrived (wall time).
+
+    ``relays``: the peers that relay (the proxy), whose heartbeats carry the proxy's tag;
+    every other peer's must carry its end-to-end tag. A beat of the wrong kind is ignored.
+    """
+
+    def __init__(self, timeout_s: float, relays: tuple[str, ...] = ()):
+        self.timeout_s = timeout_s
+        self.relays = relays
+        self.last: dict[str, float] = {}
+        self.on_beat: Callable[[str], None] | None = None
+
+    def beat(self, name: str, e2e: bool) -> None:
+        if (name in self.relays) == e2e:
+            return
+        first = name not in self.last or not self.fresh(name)
+        self.last[name] = time.monotonic()
+        if first and self.on_beat is not None:
+            self.on_beat(name)
+
+    def fresh(self, name: str) -> bool:
+        t = self.last.get(name)
+        return t is not None and time.monotonic() - t <= self.timeout_s
 
 
 class PeerWatch:
-    """Which peers are alive, from their liveliness tokens or the proxy's relays."""
+    """Which peers are alive: a peer is alive while its liveliness token (or the proxy's
+    relay of it) is there *and* its authenticated heartbeats keep arriving (:class:`Beats`),
+    so that a spoofed token neither makes a peer appear nor hides its death."""
 
     def __init__(self, transport: Transport, run_id: str, wake: threading.Condition,
-                 on_change: Callable[[str, bool], None] | None = None):
+                 on_change: Callable[[str, bool], None] | None = None,
+                 beats: Beats | None = None):
         self._keys: set[str] = set()
         self.wake = wake
         self.seen: set[str] = set()
         self.on_change = on_change
+        self.beats = beats
+        self._state: dict[str, bool] = {}
+        if beats is not None:
+            beats.on_beat = lambda name: self.refresh()
         self._handle = transport.watch_alive(keys.alive(run_id), self._cb)
 
     def _cb(self, key: str, alive: bool) -> None:
-        node = keys.alive_node(key)
         with self.wake:
-            was = self.alive(node)
             (self._keys.add if alive else self._keys.discard)(key)
-            now = self.alive(node)
-            if now:
-                self.seen.add(node)
-            self.wake.notify_all()
-        if was != now and self.on_change is not None:
-            self.on_change(node, now)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Re-evaluate every known peer (after a token, a first beat, or periodically:
+        heartbeats that stop are noticed here); report changes."""
+        changes = []
+        with self.wake:
+            names = {keys.alive_node(k) for k in self._keys} | set(self._state)
+            if self.beats is not None:
+                names |= set(self.beats.last)
+            for node in names:
+                now = self.alive(node)
+                if now:
+                    self.seen.add(node)
+                if self._state.get(node, False) != now:
+                    self._state[node] = now
+                    changes.append((node, now))
+            if changes:
+                self.wake.notify_all()
+        if self.on_change is not None:
+            for node, now in changes:
+                self.on_change(node, now)
 
     def alive(self, node: str) -> bool:
+        if self.beats is not None and not self.beats.fresh(node):
+            return False
         return any(keys.alive_node(k) == node for k in self._keys)
 
     def close(self) -> None:
@@ -359,9 +537,12 @@ class Endpoint:
     name: str = "node"
 
     def __init__(self, transport: Transport, run_id: str, clock: RunClock,
-                 log_path: Path | None):
+                 log_path: Path | None, auth: Auth):
         if not isinstance(clock, RunClock):
             raise TypeError(f"clock must be a RunClock (common.clock), not {clock!r}")
+        if not isinstance(auth, Auth) or auth.run_id != run_id:
+            raise TypeError(f"auth must be the run's common.auth.Auth, not {auth!r}")
+        self.auth = auth
         self.transport = transport
         self.run_id = run_id
         self.clock = clock
@@ -389,10 +570,16 @@ class Node(Endpoint, ABC):
 
     peers: tuple[str, ...] = ()
     """Nodes that must be alive before the first tick, and whose loss is handled."""
+    relays: tuple[str, ...] = ()
+    """Those of :attr:`peers` that relay (the proxy): their heartbeats carry the proxy's
+    tag; the others' carry their end-to-end tag."""
 
     def __init__(self, transport: Transport, run_id: str, clock: RunClock,
-                 log_path: Path | None):
-        super().__init__(transport, run_id, clock, log_path)
+                 log_path: Path | None, auth: Auth):
+        super().__init__(transport, run_id, clock, log_path, auth)
+        self.beats = Beats(auth.policy.heartbeat_timeout_s, self.relays)
+        self._beating = threading.Event()
+        self._beat_thread: threading.Thread | None = None
         self._lock = threading.RLock()
         self.wake = threading.Condition(self._lock)
         self.inboxes: dict[str, Inbox] = {}
@@ -421,9 +608,9 @@ class Node(Endpoint, ABC):
                   depends_on: tuple[str, ...] | None = None) -> Inbox:
         """Subscribe to ``direction``'s deliveries. ``depends_on``: the peers whose loss
         releases a wait on it (default: all of :attr:`peers`)."""
-        inbox = Inbox(direction, self.log, self.now_us, self.wake, accept,
+        inbox = Inbox(direction, self.log, self.now_us, self.wake, accept, self.auth,
                       self.peers if depends_on is None else depends_on,
-                      by_time_stamp=self.clock.conservative)
+                      by_time_stamp=self.clock.conservative, beats=self.beats)
         inbox.on_reject = lambda reason: self.event("rejected", reason)
         self.inboxes[direction] = inbox
         key = keys.stream(self.run_id, direction, keys.RX)
@@ -431,17 +618,42 @@ class Node(Endpoint, ABC):
         return inbox
 
     def add_outbox(self, direction: str) -> Outbox:
-        box = Outbox(self.transport, self.run_id, direction, self.name, self.log,
+        box = Outbox(self.transport, self.run_id, direction, self.name, self.log, self.auth,
                      hold_for_promise=self.clock.conservative)
         self.outboxes[direction] = box
         return box
 
     def start(self) -> None:
-        """Declare liveliness (after the subscriptions) and watch the peers."""
-        self.peer_watch = PeerWatch(self.transport, self.run_id, self.wake, self._peer_change)
+        """Declare liveliness (after the subscriptions), watch the peers and beat."""
+        self.peer_watch = PeerWatch(self.transport, self.run_id, self.wake, self._peer_change,
+                                    self.beats)
         self._handles.append(self.transport.declare_alive(keys.alive(self.run_id, self.name)))
+        self._heartbeat()
+        self._beat_thread = threading.Thread(target=self._beat_loop, daemon=True,
+                                             name=f"{self.name}-heartbeat")
+        self._beat_thread.start()
+
+    def _heartbeat(self) -> None:
+        t = self.now_us()
+        for box in list(self.outboxes.values()):
+            box.heartbeat(t)
+
+    def _beat_loop(self) -> None:
+        """Heartbeats every ``heartbeat_period_s`` of wall time; notices peers whose
+        heartbeats stopped."""
+        period = self.auth.policy.heartbeat_period_s
+        while not self._beating.wait(period):
+            try:
+                self._heartbeat()
+                if self.peer_watch is not None:
+                    self.peer_watch.refresh()
+            except Exception:  # noqa: BLE001 (a transport closing under us: stop beating)
+                return
 
     def close(self) -> None:
+        self._beating.set()
+        if self._beat_thread is not None:
+            self._beat_thread.join(timeout=2.0)
         if self.peer_watch:
             self.peer_watch.close()
         super().close()

@@ -15,6 +15,8 @@ the next tick, which makes a zero-delay link deadlock-free)::
     Clock(P) ----------------> Clock(horizon = P + d) ------------> horizon
     data msg, no copy goes ---> Clock(horizon = P + d)  (lone) ---> horizon
     end: Clock(NEVER, final) -> Clock(NEVER, final) --------------> final
+    (every clock the proxy sends carries the origin's message that made its promise,
+    with the origin's end-to-end tag: promises and ends count only from the owner)
                                                  ready(t') <=> horizon >= t' or final
                                                                or a depended peer lost
 
@@ -130,7 +132,10 @@ class LinkHorizon:
         return self.horizon(promise) if promise >= 0 else -1
 
     def clock(self, sender: str, seq: int, t_us: int, next_send_us: int,
-              final: bool) -> Clock:
-        """A clock forwarding a promise (a sender's clock, or a lone carried promise)."""
+              final: bool, origin: bytes = b"", origin_tag: bytes = b"") -> Clock:
+        """A clock forwarding a promise (a sender's clock, or a lone carried promise);
+        ``origin``, ``origin_tag``: the sender's message that made it, with its end-to-end
+        tag, by which the receiver checks that the promise is the sender's."""
         return Clock(sender=sender, seq=seq, t_send_us=t_us, next_send_us=next_send_us,
-                     horizon_us=self.horizon(next_send_us), final=final)
+                     horizon_us=self.horizon(next_send_us), final=final, payload=origin,
+                     payload_tag=origin_tag)

@@ -14,6 +14,13 @@ depend on how their callbacks interleave.
 * Wall clock: the frame is published when its delay has elapsed after arrival, by a
   scheduler thread.
 
+Authentication (:mod:`common.auth`): the proxy holds the ``hop`` keys, by which it checks
+what the vehicle and the operator send it (and takes their hop tag off), and the ``proxy``
+keys, with which it seals what it forwards; it has none of the end-to-end keys, so it can
+delay, drop or duplicate messages but not make one. A forwarded message keeps its
+sender's end-to-end tag (``payload_tag``); every clock carries the sender's message that
+made its promise. It relays the nodes' heartbeats and sends its own.
+
 It mirrors the vehicle's and the operator's liveliness tokens (``alive/relay/<node>``) so
 that each side sees the other even when they have no direct link, answers statistics
 queries on ``srpt/<run>/netem/stats`` (JSON), and ends when both directions have ended.
@@ -30,8 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from common import jsonio, keys
+from common.auth import TAG_BYTES, Auth, AuthError, ReplayWindow
 from common.clock import RunClock, WallClock
-from common.messages import Clock, DecodeError, Delivery, decode, encode
+from common.messages import Clock, DecodeError, Delivery, Heartbeat, decode, encode
 from common.runtime import Endpoint
 from common.sync import LinkHorizon
 from common.transport import Handle, Transport
@@ -41,8 +49,16 @@ RELAYED = ("vehicle", "operator")
 
 
 class _Direction:
-    def __init__(self, name: str, cfg: LinkConfig, rng: np.random.Generator):
+    def __init__(self, name: str, direction: str, cfg: LinkConfig, rng: np.random.Generator,
+                 auth: Auth):
         self.name = name
+        self.hop = auth.sealer(f"hop/{direction}")
+        self.seal = auth.sealer(f"proxy/{direction}").seal
+        self.window_size = auth.policy.replay_window
+        self.windows: dict[str, ReplayWindow] = {}  # per (sender, stream kind)
+        self.reasons: dict[str, int] = {}
+        self.heartbeat_seq = 0
+        self.heartbeat_key = ""
         self.model = LinkModel(cfg, rng)
         self.min_delay_us = int(np.floor(self.model.min_delay_s * 1e6))
         self.link = LinkHorizon(self.min_delay_us)
@@ -65,8 +81,8 @@ class ProxyNode(Endpoint):
 
     def __init__(self, transport: Transport, run_id: str, clock: RunClock,
                  downlink: LinkConfig, uplink: LinkConfig, seed: int,
-                 log_path: Path | None = None):
-        super().__init__(transport, run_id, clock, log_path)
+                 log_path: Path | None = None, *, auth: Auth):
+        super().__init__(transport, run_id, clock, log_path, auth)
         stamps = WallClock() if clock.conservative else clock
         stamps.start()
         self.now_us = stamps.now_us
@@ -74,12 +90,15 @@ class ProxyNode(Endpoint):
         self._by_stamp = clock.conservative
         rng_down, rng_up = (np.random.default_rng(s)
                             for s in np.random.SeedSequence(seed).spawn(2))
-        self.dirs = {keys.DOWN: _Direction("downlink", downlink, rng_down),
-                     keys.UP: _Direction("uplink", uplink, rng_up)}
+        self.dirs = {keys.DOWN: _Direction("downlink", keys.DOWN, downlink, rng_down, auth),
+                     keys.UP: _Direction("uplink", keys.UP, uplink, rng_up, auth)}
+        for direction, d in self.dirs.items():
+            d.heartbeat_key = keys.stream(run_id, direction, keys.RX, Heartbeat.TYPE)
+        self._beat_lock = threading.Lock()
         self.done = threading.Event()
         self._relays: dict[str, Handle] = {}
         self._relay_lock = threading.Lock()
-        self._heap: list[tuple[int, int, str, bytes]] = []
+        self._heap: list[tuple[int, int, str, bytes, bytes]] = []
         self._heap_cv = threading.Condition()
         self._heap_n = 0
         self._scheduler: threading.Thread | None = None
@@ -107,6 +126,31 @@ class ProxyNode(Endpoint):
                                                name="netem-scheduler")
             self._scheduler.start()
         self._handles.append(self.transport.declare_alive(keys.alive(self.run_id, self.name)))
+        self.heartbeat()
+        threading.Thread(target=self._beat_loop, daemon=True, name="netem-heartbeat").start()
+
+    def heartbeat(self, relayed: tuple[str, bytes, bytes] | None = None) -> None:
+        """The proxy's own heartbeat on both ``rx`` directions, or (``relayed``: the
+        direction, a node's heartbeat and its end-to-end tag) that node's, relayed."""
+        with self._beat_lock:
+            for direction, d in self.dirs.items():
+                body, tag = b"", b""
+                if relayed is not None:
+                    if relayed[0] != direction:
+                        continue
+                    body, tag = relayed[1], relayed[2]
+                frame = encode(Heartbeat(sender=self.name, seq=d.heartbeat_seq,
+                                         t_send_us=self.now_us(), payload=body,
+                                         payload_tag=tag))
+                d.heartbeat_seq += 1
+                self.transport.publish(d.heartbeat_key, d.seal(frame))
+
+    def _beat_loop(self) -> None:
+        while not self.done.wait(self.auth.policy.heartbeat_period_s):
+            try:
+                self.heartbeat()
+            except Exception:  # noqa: BLE001 (the transport closed under us)
+                return
 
     def close(self) -> None:
         self.done.set()
@@ -132,22 +176,43 @@ class ProxyNode(Endpoint):
                 self._relays.pop(node).close()
 
     # -- forwarding ------------------------------------------------------------------------
+    def _reject(self, d: _Direction, t_recv: int, exc: Exception, payload: bytes) -> None:
+        short = exc.reason if isinstance(exc, AuthError) else str(exc).split(":")[0][:60]
+        with d.lock:
+            d.rejected += 1
+            d.reasons[short] = d.reasons.get(short, 0) + 1
+        self.log.write(t_recv, "rej", str(exc)[:200], payload[:256])
+
     def on_sample(self, direction: str, key: str, payload: bytes) -> None:
         """Transport callback for one ``tx`` sample (never raises)."""
         d = self.dirs[direction]
         t_recv = self.now_us()
         try:
-            msg = decode(payload)
-        except DecodeError as exc:
+            sealed = d.hop.open(payload)  # body || end-to-end tag, as it goes on
+            body, tag = sealed[:-TAG_BYTES], sealed[-TAG_BYTES:]
+            msg = decode(body)
+            kind = "heartbeat" if type(msg) is Heartbeat else "stream"
+            w = d.windows.get((msg.sender, kind))
+            if w is None:
+                w = d.windows[msg.sender, kind] = ReplayWindow(d.window_size)
             with d.lock:
-                d.rejected += 1
-            self.log.write(t_recv, "rej", str(exc)[:200], payload[:256])
+                seen = w.check(msg.seq)
+            if seen is not None:
+                raise AuthError(seen, f"{msg.TYPE} seq {msg.seq} of {msg.sender}")
+            if kind == "heartbeat":
+                if msg.payload:
+                    raise DecodeError("heartbeat: a node's heartbeat has no payload")
+                self.heartbeat((direction, body, tag))
+                return
+        except (DecodeError, AuthError) as exc:
+            self._reject(d, t_recv, exc, payload)
             return
-        self.log.write(t_recv, "rx", key, payload)
+        self.log.write(t_recv, "rx", key, body)
         with d.lock:
             if isinstance(msg, Clock):
                 d.clocks += 1
-                self._forward_promise(direction, d, t_recv, msg.next_send_us, msg.final)
+                self._forward_promise(direction, d, t_recv, msg.next_send_us, msg.final,
+                                      body, tag)
                 if msg.final:
                     d.final = True
                     if all(x.final for x in self.dirs.values()):
@@ -166,34 +231,47 @@ class ProxyNode(Endpoint):
                 try:  # a valid message may still not fit a frame (time near the limit, size)
                     frame = encode(Delivery(sender=self.name, seq=d.seq, t_send_us=t_recv,
                                             t_deliver_us=t_base + delay_us, delay_us=delay_us,
-                                            copy=copy, payload=payload,
+                                            copy=copy, payload=body, payload_tag=tag,
                                             horizon_us=horizon if last else -1))
                 except DecodeError as exc:
                     d.rejected += 1
+                    d.reasons["cannot forward"] = d.reasons.get("cannot forward", 0) + 1
                     self.log.write(t_recv, "rej", f"cannot forward: {exc}"[:200], payload[:256])
                     break
                 d.seq += 1
                 due = None if by_stamp else t_recv + delay_us
-                self._publish(rx_key, frame, due)
+                self._publish(d, rx_key, frame, due)
                 carried = last and horizon >= 0
             if horizon >= 0 and not carried:  # lost, dropped or not forwardable: send it on
                 d.promises_alone += 1
-                self._forward_promise(direction, d, t_recv, msg.next_send_us, False)
+                self._forward_promise(direction, d, t_recv, msg.next_send_us, False, body, tag)
 
     def _forward_promise(self, direction: str, d: _Direction, t_recv: int,
-                         next_send_us: int, final: bool) -> None:
-        """A clock with the horizon of a promise (the caller holds ``d.lock``)."""
-        out = d.link.clock(self.name, d.seq, t_recv, next_send_us, final)
+                         next_send_us: int, final: bool, origin: bytes,
+                         origin_tag: bytes) -> None:
+        """A clock with the horizon of a promise, carrying the origin's message that made
+        it (the caller holds ``d.lock``)."""
+        out = d.link.clock(self.name, d.seq, t_recv, next_send_us, final, origin, origin_tag)
         d.seq += 1
-        self._publish(self._rx_key(direction, "clock"), encode(out), None)
+        try:
+            frame = encode(out)
+        except DecodeError as exc:  # only a maximal data message's promise does not fit
+            d.rejected += 1
+            d.reasons["cannot forward"] = d.reasons.get("cannot forward", 0) + 1
+            self.log.write(t_recv, "rej", f"cannot forward: {exc}"[:200], origin[:256])
+            return
+        self._publish(d, self._rx_key(direction, "clock"), frame, None)
 
-    def _publish(self, key: str, data: bytes, due_us: int | None) -> None:
+    def _publish(self, d: _Direction, key: str, data: bytes, due_us: int | None) -> None:
+        """Log ``data`` (a frame or clock), seal it with this direction's proxy key and
+        publish it now or (wall clock) when due."""
+        sealed = d.seal(data)
         if due_us is None:
             self.log.write(self.now_us(), "tx", key, data)
-            self.transport.publish(key, data)
+            self.transport.publish(key, sealed)
             return
         with self._heap_cv:
-            heapq.heappush(self._heap, (due_us, self._heap_n, key, data))
+            heapq.heappush(self._heap, (due_us, self._heap_n, key, data, sealed))
             self._heap_n += 1
             self._heap_cv.notify()
 
@@ -210,11 +288,11 @@ class ProxyNode(Endpoint):
                 if wait > 0:
                     self._heap_cv.wait(min(wait, 0.1))
                     continue
-                due, _, key, data = heapq.heappop(self._heap)
+                due, _, key, data, sealed = heapq.heappop(self._heap)
             now = self.now_us()
             self.lateness_us.append(now - due)
             self.log.write(now, "tx", key, data)
-            self.transport.publish(key, data)
+            self.transport.publish(key, sealed)
 
     # -- statistics ------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -226,7 +304,8 @@ class ProxyNode(Endpoint):
         for d in self.dirs.values():
             with d.lock:
                 s = d.model.stats()
-                s.update(rejected=d.rejected, clocks=d.clocks, promises_alone=d.promises_alone,
+                s.update(rejected=d.rejected, rejected_by_reason=dict(d.reasons),
+                         clocks=d.clocks, promises_alone=d.promises_alone,
                          min_delay_s=d.model.min_delay_s)
             out[d.name] = s
         if self.lateness_us:

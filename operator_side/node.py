@@ -22,6 +22,7 @@ import math
 from pathlib import Path
 
 from common import jsonio, keys
+from common.auth import Auth
 from common.clock import make_clock
 from common.config import RunConfig
 from common.lookahead import LookaheadParams, lookahead_steer
@@ -43,11 +44,12 @@ class OperatorNode(Node):
 
     name = "operator"
     peers = ("netem", "vehicle")
+    relays = ("netem",)
 
     def __init__(self, cfg: RunConfig, transport: Transport, out_dir: Path | None,
-                 track: Track):
+                 track: Track, *, auth: Auth):
         super().__init__(transport, cfg.run_id, make_clock(cfg.clock, cfg.wall_origin_unix_us),
-                         out_dir / "operator.log" if out_dir else None)
+                         out_dir / "operator.log" if out_dir else None, auth)
         self.cfg = cfg
         self.out_dir = out_dir
         self.track = track
@@ -131,7 +133,8 @@ class OperatorNode(Node):
     def result(self) -> dict:
         taus = [tau for _, tau in self.rtt_log]
         return {"operator_messages": {"sent": self.up.sent, "processed": self.processed,
-                                      "stale": self.stale, "rejected": self.inbox.rejected},
+                                      "stale": self.stale, "rejected": self.inbox.rejected,
+                                      "rejections": self.inbox.rejections()},
                 "round_trip_s": ({"mean": sum(taus) / len(taus), "min": min(taus),
                                   "max": max(taus)} if taus else None),
                 "events": [list(e) for e in self.events], "clock_stats": self.clock_stats()}

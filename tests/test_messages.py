@@ -31,6 +31,7 @@ from common.messages import (
     DecodeError,
     Delivery,
     Event,
+    Heartbeat,
     Message,
     ReferencePose,
     SteerCommand,
@@ -78,6 +79,7 @@ STATE = VehicleState(
     echo_seq=2399, echo_t_send_us=119_966_667, echo_hold_us=13_333, safe_stop=False,
     next_send_us=120_070_000,
 )
+STATE_TAG_HEX = "9b91b07ca6d698d5a8126c1dcc1b378e"  # WIRE_FORMAT.md §8: its e2e tag
 EXAMPLES: dict[str, Message] = {
     "state": STATE,
     "ref": ReferencePose(sender="operator", seq=2400, t_send_us=120_000_000, frame="global",
@@ -93,17 +95,19 @@ EXAMPLES: dict[str, Message] = {
                                                   -0.0042, "p_trace": 0.0173}),
     "event": Event(sender="vehicle", seq=2, t_send_us=95_000_000, kind="fallback",
                    text="NMPC solve failed (status 4); holding the previous plan"),
+    "heartbeat": Heartbeat(sender="vehicle", seq=17, t_send_us=4_250_000),
     "delivery": Delivery(sender="netem", seq=3601, t_send_us=120_033_333,
                          t_deliver_us=120_236_514, delay_us=203_181, copy=0,
-                         payload=encode(STATE), horizon_us=120_170_000),
+                         payload=encode(STATE), payload_tag=bytes.fromhex(STATE_TAG_HEX),
+                         horizon_us=120_170_000),
 }
-# Encoded sizes of EXAMPLES, bytes: state 419, ref 173, steer 134, clock 89, telemetry 145,
-# event 126, delivery 537 (= 419 payload + 118 frame).
+# Encoded sizes of EXAMPLES, bytes: state 419, ref 173, steer 134, clock 113, telemetry 145,
+# event 126, heartbeat 78, delivery 567 (= 419 payload + 148 frame).
 # The largest VehicleState with an ASCII sender (node names are key chunks [A-Za-z0-9_.-],
 # common/keys.py) and every int at 9 bytes is 507; the codec itself allows any printable
 # 64-character sender, and 64 four-byte characters make it 700.
-EXAMPLE_SIZES = {"state": 419, "ref": 173, "steer": 134, "clock": 89, "telemetry": 145,
-                 "event": 126, "delivery": 537}
+EXAMPLE_SIZES = {"state": 419, "ref": 173, "steer": 134, "clock": 113, "telemetry": 145,
+                 "event": 126, "heartbeat": 78, "delivery": 567}
 
 
 def wire(m: Message) -> dict:
@@ -153,8 +157,8 @@ def strategy(s, *, map_size: int = 12, bytes_size: int = 300):
             return st.text(PRINTABLE, max_size=n)
         case mi.BoolType():
             return st.booleans()
-        case mi.BytesType(max_length=n):
-            return st.binary(max_size=min(n, bytes_size))
+        case mi.BytesType(min_length=lo, max_length=n):
+            return st.binary(min_size=lo or 0, max_size=min(n, bytes_size))
         case mi.DictType(key_type=k, value_type=v, max_length=n):
             return st.dictionaries(strategy(k), strategy(v), max_size=min(n, map_size))
     raise TypeError(f"no strategy for field type {s!r}")
@@ -217,7 +221,7 @@ def test_round_trip(cls, data):
 def test_delivery_of_an_encoded_message_round_trips_twice(inner, seq, delay_us):
     frame = Delivery(sender="netem", seq=seq, t_send_us=inner.t_send_us,
                      t_deliver_us=inner.t_send_us, delay_us=delay_us, copy=0,
-                     payload=encode(inner))
+                     payload=encode(inner), payload_tag=bytes(16))
     outer = decode(encode(frame))
     assert outer == frame
     assert decode(outer.payload) == inner
@@ -258,8 +262,8 @@ def at_limits(s) -> list:
             return ["", "x" * n, "\U0001f697" * n, "é ü ß 日本"[:n]]
         case mi.BoolType():
             return [False, True]
-        case mi.BytesType(max_length=n):
-            return [b"", bytes(range(256)) * (n // 256)]
+        case mi.BytesType(min_length=lo, max_length=n):
+            return [bytes(lo or 0), (bytes(range(256)) * (n // 256 + 1))[:n]]
         case mi.DictType(max_length=n):
             return [{}, {f"{i:064d}": (-1e12 if i % 2 else 1e12) for i in range(n)}]
     raise TypeError(s)
@@ -315,7 +319,7 @@ def test_values_changed_after_construction_are_checked_when_encoded():
 def test_encoded_sizes():
     sizes = {t: len(encode(m)) for t, m in EXAMPLES.items()}
     assert sizes == EXAMPLE_SIZES
-    assert sizes["delivery"] == sizes["state"] + 118
+    assert sizes["delivery"] == sizes["state"] + 148
     big_ints = dict(seq=2**63 - 1, t_send_us=-(2**62), echo_seq=2**63 - 1,
                     echo_t_send_us=-(2**62), echo_hold_us=2**62, next_send_us=2**62)
     assert len(encode(replace(STATE, sender="x" * 64, **big_ints))) == 507
@@ -323,7 +327,7 @@ def test_encoded_sizes():
     frame = replace(EXAMPLES["delivery"], sender="x" * 64, seq=2**63 - 1,
                     t_send_us=2**62, t_deliver_us=2**62, delay_us=2**62, copy=16,
                     payload=bytes(MAX_MESSAGE_BYTES), horizon_us=2**62)
-    assert len(encode(frame)) == MAX_MESSAGE_BYTES + 202 <= MAX_MESSAGE_BYTES + FRAME_BYTES
+    assert len(encode(frame)) == MAX_MESSAGE_BYTES + 232 <= MAX_MESSAGE_BYTES + FRAME_BYTES
 
 
 NODE_NAME = st.text(st.sampled_from("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ"
@@ -457,8 +461,8 @@ def test_ext_types_are_rejected():
 # --- rejection: header, fields -------------------------------------------------------------
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, -1, 2**64 - 1, "2", None, True, 2.0, b"\x02",
-                                     [2], {"v": 2}], ids=repr)
+@pytest.mark.parametrize("version", [0, 1, 2, 4, -1, 2**64 - 1, "3", None, True, 3.0,
+                                     b"\x03", [3], {"v": 3}], ids=repr)
 def test_other_versions_are_rejected(version):
     assert "schema version" in rejected(pack(wire(STATE) | {"v": version}))
 
@@ -487,7 +491,7 @@ def test_a_message_of_another_type_with_these_fields_is_rejected():
     d = wire(EXAMPLES["clock"])
     assert rejected(pack(d | {"type": "state"})) == "state: unknown fields ['horizon_us']"
     d = wire(EXAMPLES["clock"])
-    del d["horizon_us"], d["final"]
+    del d["horizon_us"], d["final"], d["payload"], d["payload_tag"]
     assert rejected(pack(d | {"type": "state"})) == "state: missing fields ['est_x_m']"
 
 
@@ -568,8 +572,8 @@ def out_of_range(s) -> list:
             return ["x" * (n + 1), "\U0001f697" * (n + 1)]
         case mi.BoolType():
             return []
-        case mi.BytesType(max_length=n):
-            return [bytes(n + 1)]
+        case mi.BytesType(min_length=lo, max_length=n):
+            return [bytes(n + 1)] + ([bytes(lo - 1)] if lo else [])
         case mi.DictType(max_length=n):
             return [{f"k{i}": 0.0 for i in range(n + 1)}, {"k": 1.0000000000000002e12},
                     {"k": -1.0000000000000002e12}, {"x" * 65: 0.0}, {"": math.nan},
@@ -707,7 +711,7 @@ def test_deeply_nested_structures_are_rejected_without_blowing_the_stack(depth, 
 
 def test_reasons_stay_short_for_huge_values():
     reason = rejected(pack(wire(STATE) | {"v": [[0] * 1000] * 60}))
-    assert reason == "schema version <list> not supported (want 2)"
+    assert reason == "schema version <list> not supported (want 3)"
     reason = rejected(pack(wire(STATE) | {"type": "s" * 4000}))
     assert len(reason) < 100
 
@@ -765,7 +769,7 @@ def test_decode_fuzz_only_decode_error_escapes(entries, mtype, extra, count):
     """Maps of known and junk keys with junk values, a wrong entry count, trailing bytes:
     decode returns a valid message or raises DecodeError, never anything else."""
     body = b"".join(pack(k) + pack(v) for k, v in entries)
-    for raw in (header(len(entries) + 2) + pack("type") + pack(mtype) + pack("v") + pack(2)
+    for raw in (header(len(entries) + 2) + pack("type") + pack(mtype) + pack("v") + pack(3)
                 + body,
                 header(count) + pack("type") + pack(mtype) + body + extra,
                 header(len(entries)) + body):
@@ -777,11 +781,11 @@ def test_decode_fuzz_only_decode_error_escapes(entries, mtype, extra, count):
 
 
 @pytest.mark.parametrize("raw", [
-    b"", b"\xc1", b"\x80", b"\x81\xa1v\x02", pack({"v": 2, "type": "clock"}),
+    b"", b"\xc1", b"\x80", b"\x81\xa1v\x03", pack({"v": 3, "type": "clock"}),
     # repeated keys, top level (fixmap, map16) and with trailing bytes
-    b"\x83\xa1v\x02\xa1v\x02\xa4type\xa5clock",
-    b"\xde\x00\x03\xa1v\x02\xa1v\x02\xa4type\xa5clock",
-    b"\x83\xa1v\x02\xa1v\x02\xa4type\xa5clock\x00",
+    b"\x83\xa1v\x03\xa1v\x03\xa4type\xa5clock",
+    b"\xde\x00\x03\xa1v\x03\xa1v\x03\xa4type\xa5clock",
+    b"\x83\xa1v\x03\xa1v\x03\xa4type\xa5clock\x00",
 ], ids=repr)
 def test_edge_cases_are_rejected(raw):
     rejected(raw)
@@ -812,3 +816,36 @@ def test_wire_format_documents_every_field_of_every_type():
         for name in names(cls):
             if name not in COMMON:
                 assert f"| `{name}` |" in section, f"{cls.TYPE}.{name} not in its table"
+
+
+def test_wire_format_tag_example_is_what_an_independent_blake2b_computes():
+    """§8's worked example, recomputed with hashlib alone (no common.auth), and the
+    reference implementation agrees."""
+    import hashlib
+
+    from common.auth import Keyring
+
+    doc = WIRE_FORMAT.read_text(encoding="utf-8")
+    row = dict(re.findall(r"^\| (.+?) \| `([0-9a-f]{32,64})` \|$", doc, re.M))
+    person = b"srpt-teleop-kdf"
+
+    def kdf(key: bytes, label: str) -> bytes:
+        return hashlib.blake2b(label.encode(), key=key, digest_size=32, person=person).digest()
+
+    def mac(key: bytes, data: bytes) -> bytes:
+        return hashlib.blake2b(b"\x02r1\x04down" + data, key=key, digest_size=16).digest()
+
+    secret = bytes(range(32))
+    body = encode(STATE)
+    base, hop_base = kdf(secret, "e2e/down"), kdf(secret, "hop/down")
+    e2e = mac(kdf(base, "run/r1"), body)
+    hop = mac(kdf(hop_base, "run/r1"), body + e2e)
+    assert row["`B[e2e/down]`"] == base.hex()
+    assert row["`K[e2e/down]` for `r1`"] == kdf(base, "run/r1").hex()
+    assert row["e2e tag of the `state` of §7 on `down`"] == e2e.hex() == STATE_TAG_HEX
+    assert row["`B[hop/down]`"] == hop_base.hex()
+    assert row["`K[hop/down]` for `r1`"] == kdf(hop_base, "run/r1").hex()
+    assert row["hop tag of that `state ‖ e2e`"] == hop.hex()
+    ring = Keyring.from_secret(secret)
+    sealed = ring.sealer("hop/down", "r1").seal(ring.sealer("e2e/down", "r1").seal(body))
+    assert sealed == body + e2e + hop and len(sealed) == 451

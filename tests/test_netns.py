@@ -117,7 +117,7 @@ def _run_in_namespaces(netns: dict, cfg, run_dir: Path) -> float:
     """The three nodes as processes, each in its namespace; returns the wall time."""
     roles = {"netem": netns["proxy"], "vehicle": netns["vehicle"],
              "operator": netns["operator"]}
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    ring = runner.run_keyring(cfg)
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.perf_counter()
     try:
@@ -125,7 +125,7 @@ def _run_in_namespaces(netns: dict, cfg, run_dir: Path) -> float:
             with open(run_dir / f"{role}.stderr", "w") as err:
                 procs[role] = subprocess.Popen(
                     ["ip", "netns", "exec", ns, *runner.node_command(role, run_dir)],
-                    stdout=err, stderr=subprocess.STDOUT, env=env)
+                    stdout=err, stderr=subprocess.STDOUT, env=runner.node_env(ring, role))
         end = time.monotonic() + RUN_TIMEOUT_S
         for role in ("vehicle", "operator", "netem"):
             try:

@@ -19,12 +19,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common import keys
+from common.auth import Auth
 from common.clock import VirtualClock
 from common.messages import (
     MAX_MESSAGE_BYTES,
     Clock,
     DecodeError,
     Delivery,
+    Heartbeat,
     ReferencePose,
     SteerCommand,
     VehicleState,
@@ -75,19 +77,31 @@ class Harness:
         self.bus = InMemoryBus()
         self.run = run
         down, up = delay if isinstance(delay, tuple) else link_pair_config(delay)
+        self.auth = Auth.for_tests(run)  # every key: the senders' and the receivers'
         self.proxy = ProxyNode(self.bus.transport(), run, VirtualClock(), down, up, seed,
-                               log_path)
+                               log_path, auth=Auth.for_tests(run, "netem"))
         self.proxy.start()
         self.tx = self.bus.transport()
         self.rx = self.bus.transport()
         self.frames: dict[str, list[tuple[str, object]]] = {keys.DOWN: [], keys.UP: []}
         for d in (keys.DOWN, keys.UP):
+            opener = self.auth.sealer(f"proxy/{d}")
             self.rx.subscribe(keys.stream(run, d, keys.RX),
-                              lambda k, p, d=d: self.frames[d].append((k, decode(p))))
+                              lambda k, p, d=d, o=opener: self._got(d, k, decode(o.open(p))))
+
+    def _got(self, direction: str, key: str, frame) -> None:
+        if not isinstance(frame, Heartbeat):
+            self.frames[direction].append((key, frame))
+
+    def seal(self, direction: str, data: bytes) -> bytes:
+        """``data`` as a node publishes it: end-to-end and hop tags."""
+        e2e = self.auth.sealer(f"e2e/{direction}")
+        return self.auth.sealer(f"hop/{direction}").seal(e2e.seal(data))
 
     def send(self, direction: str, msg) -> bytes:
         data = encode(msg)
-        self.tx.publish(keys.stream(self.run, direction, keys.TX, msg.TYPE), data)
+        self.tx.publish(keys.stream(self.run, direction, keys.TX, msg.TYPE),
+                        self.seal(direction, data))
         return data
 
     def send_raw(self, direction: str, kind: str, data: bytes) -> None:
@@ -255,13 +269,16 @@ def _garbage(rng: np.random.Generator) -> list[bytes]:
 def test_garbage_is_rejected_counted_and_does_not_stop_the_flow(tmp_path):
     h = Harness("paper", seed=3, log_path=tmp_path / "netem.log")
     garbage = _garbage(np.random.default_rng(8))
-    for data in garbage:
+    for data in garbage:  # bare (the hop tag fails) and sealed (the decoder rejects it)
         for kind in ("state", "clock"):
             h.send_raw(keys.DOWN, kind, data)  # publish() would raise if on_sample did
+            h.send_raw(keys.DOWN, kind, h.seal(keys.DOWN, data))
         h.send_raw(keys.UP, "ref", data)
+        h.send_raw(keys.UP, "ref", h.seal(keys.UP, data))
     s = h.proxy.stats()
-    assert s["downlink"]["rejected"] == 2 * len(garbage)
-    assert s["uplink"]["rejected"] == len(garbage)
+    assert s["downlink"]["rejected"] == 4 * len(garbage)
+    assert s["uplink"]["rejected"] == 2 * len(garbage)
+    assert s["uplink"]["rejected_by_reason"]["tag"] == len(garbage)
     assert s["downlink"]["sent"] == s["uplink"]["sent"] == 0  # no random draw consumed
     assert h.frames == {keys.DOWN: [], keys.UP: []}
     data = h.send(keys.DOWN, state(0, 0))
@@ -274,22 +291,25 @@ def test_garbage_is_rejected_counted_and_does_not_stop_the_flow(tmp_path):
     assert essence(clean.deliveries(keys.DOWN)[0]) == essence(h.deliveries(keys.DOWN)[0])
     h.close()
     rejected = [r for r in read_log(tmp_path / "netem.log") if r[1] == "rej"]
-    assert len(rejected) == 3 * len(garbage) and all(r[2] for r in rejected)  # with a reason
+    assert len(rejected) == 6 * len(garbage) and all(r[2] for r in rejected)  # with a reason
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=600))
 def test_arbitrary_bytes_never_raise(data):
     h = Harness((LinkConfig(), LinkConfig()))
-    h.send_raw(keys.DOWN, "state", data)
+    h.send_raw(keys.DOWN, "state", data)  # without tags: always rejected
+    assert h.proxy.stats()["downlink"]["rejected_by_reason"] == {"tag": 1}
+    h.send_raw(keys.DOWN, "state", h.seal(keys.DOWN, data))  # sealed: the decoder decides
     try:
-        decode(data)
-        valid = True
+        msg = decode(data)
+        valid = not isinstance(msg, Heartbeat) or not msg.payload
+        framed = valid and not isinstance(msg, Heartbeat)
     except DecodeError:
-        valid = False
+        valid = framed = False
     s = h.proxy.stats()["downlink"]
-    assert s["rejected"] == (0 if valid else 1)
-    assert len(h.frames[keys.DOWN]) == (1 if valid else 0)
+    assert s["rejected"] == (1 if valid else 2)
+    assert len(h.frames[keys.DOWN]) == (1 if framed else 0)
 
 
 def test_valid_message_at_the_end_of_time_does_not_raise():
@@ -305,10 +325,10 @@ def test_valid_message_at_the_end_of_time_does_not_raise():
 def test_oversized_frame_on_a_tx_key_is_rejected():
     h = Harness("paper")
     inner = Delivery(sender="x", seq=0, t_send_us=0, t_deliver_us=0, delay_us=0, copy=0,
-                     payload=b"\0" * MAX_MESSAGE_BYTES)
+                     payload=b"\0" * MAX_MESSAGE_BYTES, payload_tag=bytes(16))
     data = encode(inner)
     assert len(data) > MAX_MESSAGE_BYTES  # accepted by decode(): the frame limit is larger
-    h.send_raw(keys.DOWN, "delivery", data)
+    h.send_raw(keys.DOWN, "delivery", h.seal(keys.DOWN, data))
     assert h.proxy.stats()["downlink"]["rejected"] == 1
     h.close()
 

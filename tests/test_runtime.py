@@ -12,6 +12,7 @@ import msgspec
 import pytest
 
 from common import keys
+from common.auth import Auth
 from common.config import load_config
 from common.runtime import read_log
 from tools import runner
@@ -152,7 +153,8 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
                              "vehicle.off_course_m=0.0"], mode="lad", clock="wall", delay="paper",
                       out_dir=str(tmp_path))
     cfg, run_dir = runner.prepare_run(cfg)
-    procs = {r: subprocess.Popen(runner.node_command(r, run_dir),
+    ring = runner.run_keyring(cfg)
+    procs = {r: subprocess.Popen(runner.node_command(r, run_dir), env=runner.node_env(ring, r),
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
              for r in ("netem", "vehicle", "operator")}
     try:
@@ -172,6 +174,7 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
             assert time.monotonic() < deadline
             time.sleep(0.1)
         procs["operator"] = subprocess.Popen(runner.node_command("operator", run_dir),
+                                             env=runner.node_env(ring, "operator"),
                                              stdout=subprocess.DEVNULL,
                                              stderr=subprocess.DEVNULL)
         assert procs["vehicle"].wait(timeout=40) == 0
@@ -270,7 +273,7 @@ def test_telemetry_is_built_only_for_a_listener_and_counts_every_sample():
             pass
 
     bus = InMemoryBus()
-    node = Quiet(bus.transport(), "r1", VirtualClock(), None)
+    node = Quiet(bus.transport(), "r1", VirtualClock(), None, Auth.for_tests("r1"))
     calls = []
 
     def values():
@@ -303,14 +306,16 @@ def test_outbox_carries_the_steps_promise_in_its_last_data_message():
 
     bus = InMemoryBus()
     got = []
+    auth = Auth.for_tests("r", "operator")
     bus.transport().subscribe(keys.stream("r", keys.UP, keys.TX),
-                              lambda k, p: got.append(decode(p)))
+                              lambda k, p: got.append(decode(p[:-32])))  # its two tags off
 
     def cmd(seq):
         return SteerCommand(sender="operator", seq=seq, t_send_us=1000 * seq, steer_rad=0.0,
                             speed_mps=6.0, basis_seq=-1, basis_t_us=0)
 
-    box = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None), hold_for_promise=True)
+    box = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None), auth,
+                 hold_for_promise=True)
     box.queue(cmd(0))
     assert got == []
     box.end_step(0, 33_333)
@@ -327,7 +332,7 @@ def test_outbox_carries_the_steps_promise_in_its_last_data_message():
     box.queue(cmd(3))
     box.flush()
     assert got[-1] == cmd(3) and (box.sent, box.clocks) == (4, 1)
-    wall = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None))
+    wall = Outbox(bus.transport(), "r", keys.UP, "operator", RunLog(None), auth)
     wall.queue(cmd(4))
     assert got[-1] == cmd(4)
 
@@ -399,32 +404,16 @@ def test_the_runtime_knows_no_node_names():
     from common.messages import SteerCommand
     from common.runtime import Node, run_virtual_inprocess
     from common.transport import InMemoryBus
+    from netem.models import LinkConfig
+    from netem.proxy import ProxyNode
 
-    class Relay:  # stands for a proxy: tx → rx with the promise as the horizon
-        def __init__(self, transport):
-            from common.messages import Clock, Delivery, decode, encode
-
-            def fwd(key, payload, d):
-                m = decode(payload)
-                rx = keys.stream("r", d, keys.RX, m.TYPE)
-                if isinstance(m, Clock):
-                    out = Clock(sender="mid", seq=0, t_send_us=0, next_send_us=m.next_send_us,
-                                horizon_us=m.next_send_us, final=m.final)
-                else:
-                    out = Delivery(sender="mid", seq=0, t_send_us=0,
-                                   t_deliver_us=m.t_send_us, delay_us=0, copy=0,
-                                   payload=payload, horizon_us=m.next_send_us)
-                transport.publish(rx, encode(out))
-
-            for d in (keys.UP, keys.DOWN):
-                transport.subscribe(keys.stream("r", d, keys.TX),
-                                    lambda k, p, d=d: fwd(k, p, d))
-            transport.declare_alive(keys.alive("r", "mid"))
+    class Mid(ProxyNode):  # the proxy under another name, zero delay both ways
+        name = "mid"
 
     class Ping(Node):
         def __init__(self, transport, name, peer, rx, tx):
-            self.name, self.peers = name, (peer, "mid")
-            super().__init__(transport, "r", VirtualClock(), None)
+            self.name, self.peers, self.relays = name, (peer, "mid"), ("mid",)
+            super().__init__(transport, "r", VirtualClock(), None, Auth.for_tests("r"))
             self.inbox = self.add_inbox(rx, (SteerCommand,))
             self.out = self.add_outbox(tx)
             self.k, self.got = 0, []
@@ -440,10 +429,14 @@ def test_the_runtime_knows_no_node_names():
             self.k += 1
 
     bus = InMemoryBus()
-    Relay(bus.transport())
+    mid = Mid(bus.transport(), "r", VirtualClock(), LinkConfig(), LinkConfig(), 1,
+              auth=Auth.for_tests("r", "netem"))
     a = Ping(bus.transport(), "alpha", "beta", keys.DOWN, keys.UP)
     b = Ping(bus.transport(), "beta", "alpha", keys.UP, keys.DOWN)
+    mid.start()
     run_virtual_inprocess([a, b])
+    for n in (a, b, mid):
+        n.close()
     # (seq 0 is the first promise, a clock) each message taken at the tick after its stamp
     assert a.got == [1, 2, 3, 4] and b.got == [1, 2, 3, 4]
     assert a.inbox.depends_on == ("beta", "mid") and a.clock_stats()["overruns"] == 0

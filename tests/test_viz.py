@@ -215,9 +215,10 @@ def test_one_bridge_per_node_fills_one_recording(recorded, tmp_path):
     bus = InMemoryBus()
     bridges = {n: start_bridge(VizOptions(save=str(tmp_path / f"{n}.rrd")), cfg.run_id, None,
                                bus.transport(), only=(n,)) for n in ("vehicle", "operator")}
-    proxy = runner.make_proxy(cfg, bus.transport(), None)
-    nodes = [runner.make_vehicle(cfg, bus.transport(), None),
-             runner.make_operator(cfg, bus.transport(), None)]
+    ring = runner.run_keyring(cfg)
+    proxy = runner.make_proxy(cfg, bus.transport(), None, ring)
+    nodes = [runner.make_vehicle(cfg, bus.transport(), None, ring),
+             runner.make_operator(cfg, bus.transport(), None, ring)]
     proxy.start()
     run_virtual_inprocess(nodes)
     for n in nodes:  # as the runner does: the operator's "peer_lost" comes from this

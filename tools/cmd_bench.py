@@ -259,8 +259,10 @@ def bench_startup(args: argparse.Namespace) -> int:
     result: dict = {}
     for role, modules in STARTUP_IMPORTS.items():
         build = (f"from common.config import load_config; from common.transport import "
-                 f"InMemoryBus; tools.runner.{STARTUP_BUILD[role]}(load_config(None, []), "
-                 f"InMemoryBus().transport(), None); " if role in STARTUP_BUILD else "")
+                 f"InMemoryBus; from common.auth import Keyring; "
+                 f"tools.runner.{STARTUP_BUILD[role]}(load_config(None, []), "
+                 f"InMemoryBus().transport(), None, Keyring.generate()); "
+                 if role in STARTUP_BUILD else "")
         code = ("import sys, time; t0 = time.perf_counter(); import tools.cli; "
                 "tools.cli.build_parser(); "
                 + "".join(f"import {m}; " for m in modules)

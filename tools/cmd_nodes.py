@@ -5,6 +5,10 @@ For separate hosts: start the proxy where both sides can reach it, e.g.
 tcp/192.0.2.10:7447`` on the car's host and ``srpt operator --connect …`` on the
 operator's, all with the same ``--config`` (run id, mode, delay, seed). Each node writes
 its log into ``--run-dir`` (default ``<out_dir>/<run_id>``).
+
+Keys: ``srpt keys init keys.json`` once; give the vehicle and the operator that file and
+the proxy only its part (``srpt keys export keys.json --role netem netem-keys.json``),
+with ``--keys FILE`` (or ``auth.key_file``, or the file's text in ``$SRPT_KEYS``).
 """
 
 from __future__ import annotations
@@ -34,10 +38,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                        help="Zenoh endpoint to connect to")
         p.add_argument("--run-dir", type=Path, default=None, help="folder for this node's logs")
+        p.add_argument("--keys", type=Path, default=None, metavar="FILE",
+                       help="key file (srpt keys init; mode 0600); default auth.key_file, "
+                            "else $SRPT_KEYS")
         p.set_defaults(func=run_role, role=role)
 
 
 def run_role(args: argparse.Namespace) -> int:
+    from common.auth import ENV_VAR, find_keyring
     from common.config import EndpointConfig, load_config, to_toml
     from common.runtime import run_node
     from common.zenoh_transport import ZenohConfig, ZenohTransport
@@ -49,6 +57,10 @@ def run_role(args: argparse.Namespace) -> int:
     ep = dataclasses.replace(ep, listen=tuple(args.listen) if args.listen else ep.listen,
                              connect=tuple(args.connect) if args.connect else ep.connect)
     cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, **{role: ep}))
+    keyring = find_keyring(args.keys or cfg.auth.key_file)
+    if keyring is None:
+        raise ValueError(f"no keys: give --keys FILE (make one with 'srpt keys init FILE'), "
+                         f"auth.key_file, or ${ENV_VAR}")
     run_dir = args.run_dir or Path(cfg.out_dir) / cfg.run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     if not (run_dir / "config.toml").exists():
@@ -60,7 +72,7 @@ def run_role(args: argparse.Namespace) -> int:
         if args.role == "netem":
             from netem.proxy import run_proxy
 
-            proxy = runner.make_proxy(cfg, transport, run_dir)
+            proxy = runner.make_proxy(cfg, transport, run_dir, keyring)
             try:
                 stats = run_proxy(proxy, stop)
             finally:
@@ -69,7 +81,7 @@ def run_role(args: argparse.Namespace) -> int:
             print(json.dumps(stats))
         else:
             make = runner.make_vehicle if args.role == "vehicle" else runner.make_operator
-            node = make(cfg, transport, run_dir)
+            node = make(cfg, transport, run_dir, keyring)
             try:
                 run_node(node, cfg.zenoh.startup_timeout_s, stop)
                 print(json.dumps({"node": node.name, "loop_wall_time_s": node.loop_wall_time_s,

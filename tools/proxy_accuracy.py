@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from common import keys
+from common.auth import Auth, Keyring
 from common.clock import WallClock
-from common.messages import Clock, Delivery, VehicleState, decode, encode
+from common.messages import Clock, Delivery, Heartbeat, VehicleState, decode, encode
 
 RUN_ID = "wall-accuracy"
 
@@ -86,26 +87,34 @@ def measure_wall_delivery(delay: str = "paper", n: int = 400, rate_hz: float = 1
         opened.append(sender)
         receiver = ZenohTransport(ZenohConfig(connect=(ep,)))
         opened.append(receiver)
-        proxy = ProxyNode(opened[0], RUN_ID, WallClock(), down, up, seed=seed)
+        ring = Keyring.generate()  # the proxy gets its part, the ends seal and open
+        proxy = ProxyNode(opened[0], RUN_ID, WallClock(), down, up, seed=seed,
+                          auth=Auth(ring.for_role("netem"), RUN_ID))
         proxy.start()
+        e2e, hop = ring.sealer("e2e/down", RUN_ID), ring.sealer("hop/down", RUN_ID)
+        opener = ring.sealer("proxy/down", RUN_ID)
 
         def on_rx(key: str, payload: bytes) -> None:
             t_ns = time.monotonic_ns()
-            frame = decode(payload)
+            frame = decode(opener.open(payload))
             with lock:
+                if isinstance(frame, Heartbeat):
+                    return
                 if isinstance(frame, Clock):
                     clocks.append(frame)
                 else:
-                    arrivals[decode(frame.payload).seq] = (t_ns, frame)
+                    arrivals[decode(frame.payload).seq - first[0]] = (t_ns, frame)
 
+        first = [2**62]  # the states' seqs follow the clocks' (one sequence per stream)
         receiver.subscribe(keys.stream(RUN_ID, keys.DOWN, keys.RX), on_rx)
         # Clocks are forwarded at once: one coming through proves both routes exist.
         deadline = time.monotonic() + timeout_s
         i = 0
         while True:
             sender.publish(keys.stream(RUN_ID, keys.DOWN, keys.TX, "clock"),
-                           encode(Clock(sender="vehicle", seq=i, t_send_us=0, next_send_us=0,
-                                        horizon_us=-1, final=False)))
+                           hop.seal(e2e.seal(encode(Clock(
+                               sender="vehicle", seq=i, t_send_us=0, next_send_us=0,
+                               horizon_us=-1, final=False)))))
             i += 1
             time.sleep(0.02)
             with lock:
@@ -113,6 +122,7 @@ def measure_wall_delivery(delay: str = "paper", n: int = 400, rate_hz: float = 1
                     break
             if time.monotonic() > deadline:
                 raise TimeoutError("no route sender -> proxy -> receiver")
+        first[0] = i
         period_ns = int(round(1e9 / rate_hz))
         t0 = time.monotonic_ns() + period_ns
         for seq in range(n):
@@ -120,9 +130,10 @@ def measure_wall_delivery(delay: str = "paper", n: int = 400, rate_hz: float = 1
             left = target - time.monotonic_ns()
             if left > 0:
                 time.sleep(left / 1e9)
-            data = encode(_state(seq, (target - t0) // 1000))
+            data = encode(_state(i + seq, (target - t0) // 1000))  # seq after the clocks'
             t_send = time.monotonic_ns()
-            sender.publish(keys.stream(RUN_ID, keys.DOWN, keys.TX, "state"), data)
+            sender.publish(keys.stream(RUN_ID, keys.DOWN, keys.TX, "state"),
+                           hop.seal(e2e.seal(data)))
             sent[seq] = (t_send, data)
         deadline = time.monotonic() + timeout_s
         while True:

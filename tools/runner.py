@@ -84,27 +84,46 @@ def prepare_run(cfg: RunConfig) -> tuple[RunConfig, Path]:
     return cfg, run_dir
 
 
-def make_proxy(cfg: RunConfig, transport, run_dir: Path | None):
+def run_keyring(cfg: RunConfig):
+    """The run's keys (:mod:`common.auth`): ``auth.key_file``, else ``$SRPT_KEYS``, else a
+    fresh secret for this run only (never written anywhere)."""
+    from common.auth import Keyring, find_keyring
+
+    return find_keyring(cfg.auth.key_file) or Keyring.generate()
+
+
+def node_auth(cfg: RunConfig, keyring, role: str):
+    """``role``'s part of ``keyring`` for this run, with the run's freshness policy."""
+    from common.auth import Auth
+
+    return Auth(keyring.for_role(role), cfg.run_id, cfg.auth.policy())
+
+
+def make_proxy(cfg: RunConfig, transport, run_dir: Path | None, keyring):
     from common.clock import make_clock
     from netem.presets import link_pair_config
     from netem.proxy import ProxyNode
 
     down, up = link_pair_config(cfg.delay)
     return ProxyNode(transport, cfg.run_id, make_clock(cfg.clock, cfg.wall_origin_unix_us),
-                     down, up, cfg.seed, run_dir / "netem.log" if run_dir else None)
+                     down, up, cfg.seed, run_dir / "netem.log" if run_dir else None,
+                     auth=node_auth(cfg, keyring, "netem"))
 
 
-def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, plant=None, nmpc=None,
-                 track: Track | None = None):
+def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, keyring, plant=None,
+                 nmpc=None, track: Track | None = None):
     from vehicle_side.node import VehicleNode
 
-    return VehicleNode(cfg, transport, run_dir, track or load_track(cfg), plant, nmpc)
+    return VehicleNode(cfg, transport, run_dir, track or load_track(cfg), plant, nmpc,
+                       auth=node_auth(cfg, keyring, "vehicle"))
 
 
-def make_operator(cfg: RunConfig, transport, run_dir: Path | None, track: Track | None = None):
+def make_operator(cfg: RunConfig, transport, run_dir: Path | None, keyring,
+                  track: Track | None = None):
     from operator_side.node import OperatorNode
 
-    return OperatorNode(cfg, transport, run_dir, track or load_track(cfg))
+    return OperatorNode(cfg, transport, run_dir, track or load_track(cfg),
+                        auth=node_auth(cfg, keyring, "operator"))
 
 
 def write_json(path: Path, data: dict) -> None:
@@ -114,7 +133,7 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None,
-                  telemetry_log: bool = False) -> dict:
+                  telemetry_log: bool = False, keyring=None) -> dict:
     """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too;
     ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`).
 
@@ -132,9 +151,10 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
         from tools.viz import start_bridge
 
         bridge = start_bridge(viz, cfg.run_id, track, bus.transport())
-    proxy = make_proxy(cfg, bus.transport(), run_dir)
-    vehicle = make_vehicle(cfg, bus.transport(), run_dir, plant, nmpc, track)
-    operator = make_operator(cfg, bus.transport(), run_dir, track)
+    keyring = keyring or run_keyring(cfg)
+    proxy = make_proxy(cfg, bus.transport(), run_dir, keyring)
+    vehicle = make_vehicle(cfg, bus.transport(), run_dir, keyring, plant, nmpc, track)
+    operator = make_operator(cfg, bus.transport(), run_dir, keyring, track)
     proxy.start()
     results: dict = {}
     try:
@@ -177,6 +197,16 @@ def _telemetry_recorder(cfg: RunConfig, run_dir: Path, transport):
     return TelemetryRecorder(run_dir, cfg.run_id, transport)
 
 
+def node_env(keyring, role: str, base: dict | None = None) -> dict[str, str]:
+    """The environment of ``role``'s process: ``base`` (default ours) with ``role``'s part of
+    ``keyring`` in ``$SRPT_KEYS`` (no key goes on a command line or into the run folder)."""
+    from common.auth import ENV_VAR
+
+    env = dict(os.environ if base is None else base, PYTHONUNBUFFERED="1")
+    env[ENV_VAR] = keyring.for_role(role).dumps()
+    return env
+
+
 def node_command(role: str, run_dir: Path) -> list[str]:
     return [sys.executable, "-m", "tools.cli", role, "--config", str(run_dir / "config.toml"),
             "--run-dir", str(run_dir)]
@@ -195,15 +225,19 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     vehicle and the operator so that it sees their first samples; ``telemetry_log``: a
     telemetry recorder in this process, a Zenoh client of the proxy too.
     """
+    from common.auth import ENV_VAR
+
     timeout_s = timeout_s or 600.0
     procs: dict[str, subprocess.Popen] = {}
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    keyring = run_keyring(cfg)  # each node gets its part through its environment
+    env = {k: v for k, v in os.environ.items() if k != ENV_VAR} | {"PYTHONUNBUFFERED": "1"}
     viz_proc = recorder = rec_transport = None
     try:
         for role in ("netem", "vehicle", "operator"):
             with open(run_dir / f"{role}.stderr", "w") as err:
                 procs[role] = subprocess.Popen(node_command(role, run_dir), stdout=err,
-                                               stderr=subprocess.STDOUT, env=env)
+                                               stderr=subprocess.STDOUT,
+                                               env=node_env(keyring, role, env))
             if role == "netem" and telemetry_log:
                 from tools.viz_process import connectable, open_viewer_transport
 
@@ -251,6 +285,11 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
               results: dict | None = None) -> dict:
     """summary.json from the nodes' results (issue-3 schema; keys only ever added).
 
+    ``messages.rejected`` counts every message rejected (by a node or the proxy), its
+    reasons in ``rejections.by_reason``; ``rejections.duplicates`` the copies of a message
+    the link model duplicated that the receivers' replay windows kept from being applied
+    again (not rejections: they are not counted in ``messages.delivered`` either).
+
     ``results``: ``{"vehicle", "operator", "netem"}`` as :func:`run_inprocess` returns
     them; without (the nodes ran as processes), the result files in ``run_dir``.
     """
@@ -266,6 +305,12 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
                   for d in ("downlink", "uplink"))
     rejected = (vm.get("rejected", 0) + om.get("rejected", 0)
                 + sum(net.get(d, {}).get("rejected", 0) for d in ("downlink", "uplink")))
+    by_reason: dict[str, int] = {}
+    for counts in (vm.get("rejections", {}), om.get("rejections", {}),
+                   *(net.get(d, {}).get("rejected_by_reason", {}) for d in ("downlink", "uplink"))):
+        for reason, n in counts.items():
+            by_reason[reason] = by_reason.get(reason, 0) + n
+    duplicates = by_reason.pop("duplicate", 0)
     summary = {
         "mode": cfg.mode,
         "delay": cfg.delay,
@@ -294,6 +339,8 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
             "rejected": rejected,
             "stale": vm.get("stale", 0) + om.get("stale", 0),
         },
+        "rejections": {"by_reason": dict(sorted(by_reason.items())),
+                       "duplicates": duplicates},
         "safe_stops": veh["safe_stops"],
         "off_road": veh.get("off_road"),  # None without a road width (common.road)
         "nmpc": veh["nmpc"],

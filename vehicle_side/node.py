@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from common import jsonio, keys
+from common.auth import Auth
 from common.clock import make_clock
 from common.config import RunConfig
 from common.messages import ReferencePose, SteerCommand, VehicleState
@@ -39,11 +40,13 @@ class VehicleNode(Node):
 
     name = "vehicle"
     peers = ("netem", "operator")
+    relays = ("netem",)
 
     def __init__(self, cfg: RunConfig, transport: Transport, out_dir: Path | None,
-                 track: Track, plant: Plant | None = None, nmpc: Nmpc | None = None):
+                 track: Track, plant: Plant | None = None, nmpc: Nmpc | None = None, *,
+                 auth: Auth):
         super().__init__(transport, cfg.run_id, make_clock(cfg.clock, cfg.wall_origin_unix_us),
-                         out_dir / "vehicle.log" if out_dir else None)
+                         out_dir / "vehicle.log" if out_dir else None, auth)
         self.cfg, self.vc, self.out_dir, self.track = cfg, cfg.vehicle, out_dir, track
         self.stack = VehicleStack.from_config(cfg, track, plant, nmpc)
         self.watchdog = Watchdog(self.vc.watchdog_timeout_s)
@@ -132,7 +135,8 @@ class VehicleNode(Node):
                 "sim_time_s": float(self._tick_us / 1e6),
                 **self.recorder.summary(self.track, self.cfg), "safe_stops": self.safe_stops,
                 "vehicle_messages": {"sent": self.down.sent, "processed": self.processed,
-                                     "stale": self.stale, "rejected": self.inbox.rejected},
+                                     "stale": self.stale, "rejected": self.inbox.rejected,
+                                     "rejections": self.inbox.rejections()},
                 "events": [list(e) for e in self.events],
                 "loop_wall_time_s": self.loop_wall_time_s, "clock_stats": self.clock_stats()}
 
