@@ -365,21 +365,20 @@ class Inbox:
             raise AuthError("owner", f"clock of {frame.sender} without the origin's message")
         self._e2e.check(frame.payload, frame.payload_tag)
         origin = decode(frame.payload)
-        if isinstance(origin, Clock):
-            final = origin.final
-            seen = self._window(self._origins, origin.sender).check(origin.seq)
-            if seen is not None:
-                raise AuthError(seen, f"clock seq {origin.seq} of {origin.sender}")
-        elif isinstance(origin, self.accept):  # a promise carried by a message not forwarded
-            final = False
-        else:
+        is_clock = isinstance(origin, Clock)
+        if not is_clock and not isinstance(origin, self.accept):
             raise DecodeError(f"{origin.TYPE} not accepted on the {self.direction}link")
+        final = is_clock and origin.final  # a message carrying a promise is never final
         if frame.next_send_us != origin.next_send_us or frame.final != final or (
                 frame.horizon_us < origin.next_send_us):
             raise AuthError("owner", f"clock of {frame.sender} does not say what "
                             f"{origin.sender}'s message says")
         if not final:
             self._fresh(origin, t)
+        if is_clock:  # (a lone promise's message is windowed if a copy of it is taken)
+            seen = self._window(self._origins, origin.sender).check(origin.seq)
+            if seen is not None:
+                raise AuthError(seen, f"clock seq {origin.seq} of {origin.sender}")
         self.log.write(t, "rx", key, body)
         with self.wake:
             self.horizon.on_clock(frame)

@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "tools.cmd_track",
     "tools.cmd_nodes",
     "tools.cmd_certs",
+    "tools.cmd_keys",
     "tools.cmd_tune",
     "tools.cmd_bench",
     "tools.cmd_viz",

@@ -133,9 +133,11 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None,
-                  telemetry_log: bool = False, keyring=None) -> dict:
+                  telemetry_log: bool = False, keyring=None, bus=None) -> dict:
     """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too;
-    ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`).
+    ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`; ``keyring``: the
+    run's keys, default :func:`run_keyring`; ``bus``: an :class:`InMemoryBus` to use, on
+    which a test may listen and attack).
 
     Returns the nodes' results as :func:`summarize` takes them: ``{"vehicle": ...,
     "operator": ..., "netem": ...}``.
@@ -143,7 +145,7 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
     from common.runtime import run_node, run_virtual_inprocess
     from common.transport import InMemoryBus
 
-    bus = InMemoryBus()
+    bus = bus or InMemoryBus()
     bridge = None
     recorder = _telemetry_recorder(cfg, run_dir, bus.transport()) if telemetry_log else None
     track = load_track(cfg)  # immutable: one for all in this process
