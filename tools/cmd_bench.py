@@ -23,6 +23,11 @@ other load on the machine) with the heavy packages loaded.
 ``srpt bench proxy`` sends vehicle states through a wall-clock proxy over Zenoh on
 loopback and prints how late they arrive against their send time plus the applied delay
 (:mod:`tools.proxy_accuracy`).
+
+``srpt bench auth`` prints the cost per message of the tags (keyed BLAKE2b, the chosen
+primitive, beside HMAC-SHA256 and Ed25519) and of each hop's whole path with them;
+``srpt bench fuzz N`` feeds N mutated samples to the proxy's and a receiver's decoder and
+verifier and prints the outcomes by kind (:mod:`tools.auth_bench`).
 """
 
 from __future__ import annotations
@@ -73,6 +78,45 @@ def register(sub: argparse._SubParsersAction) -> None:
     bx.add_argument("--rate-hz", type=float, default=100.0, help="send rate (default 100)")
     bx.add_argument("--json", action="store_true", help="print the figures as JSON")
     bx.set_defaults(func=bench_proxy)
+    ba = bsub.add_parser("auth", help="cost per message of signing and verifying")
+    ba.add_argument("--n", type=int, default=20000, help="messages per timing (default 20000)")
+    ba.add_argument("--json", action="store_true", help="print the figures as JSON")
+    ba.set_defaults(func=bench_auth)
+    bf = bsub.add_parser("fuzz", help="fuzz the decoder and verifier of the proxy and the "
+                         "receivers; counts by outcome")
+    bf.add_argument("n", type=int, help="inputs, e.g. 1000000")
+    bf.add_argument("--seed", type=int, default=0, help="seed of the mutations (default 0)")
+    bf.add_argument("--json", action="store_true", help="print the counts as JSON")
+    bf.set_defaults(func=bench_fuzz)
+
+
+def bench_auth(args: argparse.Namespace) -> int:
+    from tools.auth_bench import tag_costs
+
+    out = tag_costs(args.n)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"per {out.pop('message_bytes')}-byte state message, µs (best of 5 × {args.n}):")
+    for k, v in out.items():
+        print(f"  {k.removesuffix('_us'):<24} {v:8.2f}")
+    return 0
+
+
+def bench_fuzz(args: argparse.Namespace) -> int:
+    from tools.auth_bench import fuzz
+
+    if args.n < 1:
+        raise ValueError("n must be ≥ 1")
+    out = fuzz(args.n, args.seed, report_every=0 if args.json else 100_000)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"{out['inputs']} inputs in {out['seconds']:.0f} s:")
+        for k, v in sorted(out["outcomes"].items()):
+            print(f"  {k:<24} {v}")
+        print(f"exceptions: {out['exceptions']}")
+    return 1 if out["exceptions"] else 0
 
 
 def _time_plant(plant, sim_seconds: float, env_of=None, repeat: int = 3) -> float:
