@@ -71,7 +71,8 @@ def _str(max_len: int, doc: str = "") -> Any:
 
 
 Sender = _str(64, "node name of the sender")
-Seq = _int(0, _I64, "per-sender, per-stream sequence number, from 0")
+Seq = _int(0, _I64, "per-sender, per-stream sequence number, increasing (from 0 on the "
+           "virtual clock, from the Unix time in µs at the sender's start on the wall clock)")
 TimeUs = _int(-_T_MAX_US, _T_MAX_US)
 Pos = _float(-_POS_M, _POS_M)
 Angle = _float(-_ANGLE_RAD, _ANGLE_RAD)

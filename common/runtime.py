@@ -161,6 +161,13 @@ def read_log(path: Path) -> list[tuple[int, str, str, bytes]]:
     return out
 
 
+def first_seq_now() -> int:
+    """First sequence number of a stream that follows wall time: the Unix time in µs, so
+    that a restarted sender's numbers continue above its last incarnation's (which the
+    receivers' replay windows remember) while it sends less than one message a µs."""
+    return time.time_ns() // 1000
+
+
 class Outbox:
     """One outgoing stream (e.g. the vehicle's downlink): seq numbers, promises, the log.
 
@@ -172,12 +179,12 @@ class Outbox:
     """
 
     def __init__(self, transport: Transport, run_id: str, direction: str, sender: str,
-                 log: RunLog, auth: Auth, hold_for_promise: bool = False):
+                 log: RunLog, auth: Auth, hold_for_promise: bool = False, first_seq: int = 0):
         self.hold_for_promise = hold_for_promise
         self._e2e = auth.sealer(f"e2e/{direction}")
         self._hop = auth.sealer(f"hop/{direction}")
         self._heartbeat_key = keys.stream(run_id, direction, keys.TX, Heartbeat.TYPE)
-        self._heartbeat_seq = 0
+        self._heartbeat_seq = first_seq_now()
         self._held: Message | None = None
         self.transport = transport
         self.run_id = run_id
@@ -185,7 +192,7 @@ class Outbox:
         self.sender = sender
         self.log = log
         self.promise = Promise()
-        self._seq = 0
+        self._seq = first_seq
         self.sent = 0
         self.clocks = 0
         self._keys: dict[str, str] = {}  # per message type: its key on this stream
@@ -262,7 +269,8 @@ class Inbox:
 
     Every sample must be sealed by the proxy (``proxy/<direction>`` key) and carry an
     original message with its sender's end-to-end tag (``e2e/<direction>``), fresh by
-    ``auth.policy``: each proxy frame once (its ``seq`` in a replay window), each origin
+    ``auth.policy`` (``time_bounds``: the send times too, on a timeline the nodes share):
+    each proxy frame once (its ``seq`` in a replay window), each origin
     message's ``seq`` once per sender (checked when taken, in delivery order, so that the
     first-delivered copy of a duplicated message is the one applied and the others are
     counted in :attr:`duplicates`), its ``t_send_us`` within the time bounds. A clock's
@@ -273,7 +281,7 @@ class Inbox:
     def __init__(self, direction: str, log: RunLog, now_us: Callable[[], int],
                  wake: threading.Condition, accept: tuple[type[Message], ...], auth: Auth,
                  depends_on: tuple[str, ...] = (), by_time_stamp: bool = True,
-                 beats: Beats | None = None):
+                 beats: Beats | None = None, time_bounds: bool = True):
         self.direction = direction
         self.log = log
         self.now_us = now_us
@@ -281,6 +289,7 @@ class Inbox:
         self.accept = accept
         self.depends_on = depends_on
         self.by_time_stamp = by_time_stamp
+        self.time_bounds = time_bounds
         self._lock = wake._lock  # holding it is holding ``wake`` (one call, not two)
         self.pending: list[Delivered] = []
         self.horizon = Horizon()
@@ -316,7 +325,10 @@ class Inbox:
 
     def _fresh(self, msg: Message, t_us: int) -> None:
         """Time bounds of an origin message: the receiver's clock (wall) or, virtual,
-        how far its inputs are known (its tick or its horizon, the later)."""
+        how far its inputs are known (its tick or its horizon, the later); none without a
+        shared timeline (a wall clock whose origin is each node's own start)."""
+        if not self.time_bounds:
+            return
         now = t_us
         if self.by_time_stamp and self.horizon.horizon_us > now:
             now = self.horizon.horizon_us
@@ -607,9 +619,11 @@ class Node(Endpoint, ABC):
                   depends_on: tuple[str, ...] | None = None) -> Inbox:
         """Subscribe to ``direction``'s deliveries. ``depends_on``: the peers whose loss
         releases a wait on it (default: all of :attr:`peers`)."""
+        clock = self.clock  # a wall clock of origin 0 starts at this node's own start:
+        shared = clock.conservative or getattr(clock, "origin_unix_us", 0) != 0  # no bounds
         inbox = Inbox(direction, self.log, self.now_us, self.wake, accept, self.auth,
                       self.peers if depends_on is None else depends_on,
-                      by_time_stamp=self.clock.conservative, beats=self.beats)
+                      by_time_stamp=clock.conservative, beats=self.beats, time_bounds=shared)
         inbox.on_reject = lambda reason: self.event("rejected", reason)
         self.inboxes[direction] = inbox
         key = keys.stream(self.run_id, direction, keys.RX)
@@ -617,8 +631,10 @@ class Node(Endpoint, ABC):
         return inbox
 
     def add_outbox(self, direction: str) -> Outbox:
+        conservative = self.clock.conservative  # virtual: deterministic numbers from 0
         box = Outbox(self.transport, self.run_id, direction, self.name, self.log, self.auth,
-                     hold_for_promise=self.clock.conservative)
+                     hold_for_promise=conservative,
+                     first_seq=0 if conservative else first_seq_now())
         self.outboxes[direction] = box
         return box
 

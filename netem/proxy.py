@@ -40,7 +40,7 @@ from common import jsonio, keys
 from common.auth import TAG_BYTES, Auth, AuthError, ReplayWindow
 from common.clock import RunClock, WallClock
 from common.messages import Clock, DecodeError, Delivery, Heartbeat, decode, encode
-from common.runtime import Endpoint
+from common.runtime import Endpoint, first_seq_now
 from common.sync import LinkHorizon
 from common.transport import Handle, Transport
 from netem.models import LinkConfig, LinkModel
@@ -57,7 +57,7 @@ class _Direction:
         self.window_size = auth.policy.replay_window
         self.windows: dict[str, ReplayWindow] = {}  # per (sender, stream kind)
         self.reasons: dict[str, int] = {}
-        self.heartbeat_seq = 0
+        self.heartbeat_seq = first_seq_now()
         self.heartbeat_key = ""
         self.model = LinkModel(cfg, rng)
         self.min_delay_us = int(np.floor(self.model.min_delay_s * 1e6))
@@ -94,6 +94,8 @@ class ProxyNode(Endpoint):
                      keys.UP: _Direction("uplink", keys.UP, uplink, rng_up, auth)}
         for direction, d in self.dirs.items():
             d.heartbeat_key = keys.stream(run_id, direction, keys.RX, Heartbeat.TYPE)
+            if not self._by_stamp:  # wall clock: a restarted proxy's frames number on
+                d.seq = first_seq_now()
         self._beat_lock = threading.Lock()
         self.done = threading.Event()
         self._relays: dict[str, Handle] = {}

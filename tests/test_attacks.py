@@ -269,8 +269,8 @@ def test_a_spoofed_token_does_not_hide_a_death():
         assert _wait(lambda: not vehicle.peer_watch.alive("operator"))
         took = time.monotonic() - t0
         assert vehicle.paced()  # released: the vehicle no longer waits for it
-        assert any(e[1] == "peer_lost" and e[2].startswith("operator")
-                   for e in vehicle.events)
+        assert _wait(lambda: any(e[1] == "peer_lost" and e[2].startswith("operator")
+                                 for e in vehicle.events))  # at its next heartbeat
         print(f"operator lost {took:.2f} s after its death (timeout 0.3 s)")
     finally:
         vehicle.close()
