@@ -55,7 +55,7 @@ class _Direction:
         self.hop = auth.sealer(f"hop/{direction}")
         self.seal = auth.sealer(f"proxy/{direction}").seal
         self.window_size = auth.policy.replay_window
-        self.windows: dict[str, ReplayWindow] = {}  # per (sender, stream kind)
+        self.windows: dict[tuple[str, str], ReplayWindow] = {}  # per (sender, stream kind)
         self.reasons: dict[str, int] = {}
         self.heartbeat_seq = first_seq_now()
         self.heartbeat_key = ""
