@@ -64,6 +64,12 @@ class AuthError(ValueError):
         self.reason = reason
 
 
+def untagged(sample: bytes, tags: int) -> bytes:
+    """``sample`` without its last ``tags`` tags, *not checked*: for viewers, which hold no
+    keys and act on nothing (a ``tx`` sample has 2, an ``rx`` sample 1, telemetry none)."""
+    return sample[:-TAG_BYTES * tags] if tags else sample
+
+
 def derive(parent: bytes, label: str) -> bytes:
     """A 32-byte key for ``label`` from ``parent``: keyed BLAKE2b-256 of the label's UTF-8
     bytes, personalisation ``srpt-teleop-kdf``."""

@@ -489,3 +489,21 @@ def test_attacks_over_zenoh_are_rejected_and_change_nothing(clean, tmp_path):
     assert set(reasons) == {"tag"} and 30 < reasons["tag"] <= sent[0]
     assert summary["completed"] and summary["safe_stops"] == 0
     assert (run_dir / "vehicle_traj.csv").read_bytes() == clean[1]
+
+
+@pytest.mark.parametrize(("override", "match"), [
+    ("auth.replay_window=8", "replay_window must be 16..65536"),
+    ("auth.max_future_s=0", "max_future_s must be positive"),
+    ("auth.max_age_s=-1.0", "max_age_s must be positive"),
+    ("auth.heartbeat_timeout_s=0.3", "at least twice"),
+    ("auth.key=1", r"unknown setting\(s\) in \[auth\]: key"),
+])
+def test_auth_settings_are_validated(override, match):
+    with pytest.raises(ValueError, match=match):
+        load_config(None, [override])
+
+
+def test_auth_settings_reach_every_node():
+    cfg = load_config(None, ["auth.replay_window=64", "auth.max_future_s=0.5"])
+    auth = runner.node_auth(cfg, Keyring.generate(), "vehicle")
+    assert auth.policy.replay_window == 64 and auth.policy.max_future_us == 500_000

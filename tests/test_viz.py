@@ -161,17 +161,19 @@ def test_expected_channels_bad_input_and_relative_references(tmp_path):
     pub.publish(keys.telemetry(run, "operator", "operator"),
                 _tel(100_000, "operator", "operator", {"d_x_m": 7.0, "d_y_m": 1.0, "tau_s": 0.3}))
     st = _state(500_000, 10.0, 0.5)
-    pub.publish(keys.stream(run, keys.DOWN, keys.TX, "state"), encode(st))
+    tags = bytes(32)  # a viewer takes a sample's tags off unchecked (it holds no keys)
+    pub.publish(keys.stream(run, keys.DOWN, keys.TX, "state"), encode(st) + tags)
     rel = ReferencePose(sender="operator", seq=0, t_send_us=700_000, frame="relative", x_m=6.0,
                         y_m=0.0, yaw_rad=0.1, speed_mps=6.0, basis_seq=st.seq,
                         basis_t_us=st.t_send_us)
     up_rx = keys.stream(run, keys.UP, keys.RX, "ref")
     frame = Delivery(sender="netem", seq=0, t_send_us=700_000, t_deliver_us=760_000,
-                     delay_us=60_000, copy=0, payload=encode(rel))
-    pub.publish(up_rx, encode(frame))
+                     delay_us=60_000, copy=0, payload=encode(rel), payload_tag=tags[:16])
+    pub.publish(up_rx, encode(frame) + tags[:16])
     bad_inner = Delivery(sender="netem", seq=1, t_send_us=800_000, t_deliver_us=860_000,
-                         delay_us=60_000, copy=0, payload=b"\x81\xa1v\x07")
-    pub.publish(up_rx, encode(bad_inner))
+                         delay_us=60_000, copy=0, payload=b"\x81\xa1v\x07",
+                         payload_tag=tags[:16])
+    pub.publish(up_rx, encode(bad_inner) + tags[:16])
     pub.publish(keys.telemetry(run, "vehicle", "x"), b"\xc1 not msgpack")
     pub.publish(keys.event(run, "vehicle"), encode(Event(
         sender="vehicle", seq=0, t_send_us=900_000, kind="safe_stop", text="test stop")))

@@ -51,6 +51,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from common import keys
+from common.auth import untagged
 from common.messages import (
     DecodeError,
     Delivery,
@@ -536,8 +537,9 @@ class RerunBridge:
         return t
 
     def _decode(self, route: str, payload: bytes, cls: type[Message]):
-        try:
-            msg = decode(payload)
+        try:  # a viewer holds no keys: it shows what it hears, tags taken off unchecked
+            msg = decode(untagged(payload, 2 if route.startswith("tx_") else
+                                  1 if route.startswith("rx_") else 0))
             if not isinstance(msg, cls):
                 raise DecodeError(f"expected {cls.TYPE}, got {msg.TYPE}")
             return msg
