@@ -40,7 +40,7 @@ from common import jsonio, keys
 from common.auth import TAG_BYTES, Auth, AuthError, ReplayWindow
 from common.clock import RunClock, WallClock
 from common.messages import Clock, DecodeError, Delivery, Heartbeat, decode, encode
-from common.runtime import Endpoint, first_seq_now
+from common.runtime import Beats, Endpoint, first_seq_now
 from common.sync import LinkHorizon
 from common.transport import Handle, Transport
 from netem.models import LinkConfig, LinkModel
@@ -97,6 +97,8 @@ class ProxyNode(Endpoint):
             if not self._by_stamp:  # wall clock: a restarted proxy's frames number on
                 d.seq = first_seq_now()
         self._beat_lock = threading.Lock()
+        self.beats = Beats(auth.policy.heartbeat_timeout_s)
+        """The nodes' heartbeats the proxy relayed (hop tag checked), by sender."""
         self.done = threading.Event()
         self._relays: dict[str, Handle] = {}
         self._relay_lock = threading.Lock()
@@ -204,6 +206,7 @@ class ProxyNode(Endpoint):
             if kind == "heartbeat":
                 if msg.payload:
                     raise DecodeError("heartbeat: a node's heartbeat has no payload")
+                self.beats.beat(msg.sender, e2e=True)  # its hop tag: the node itself
                 self.heartbeat((direction, body, tag))
                 return
         except (DecodeError, AuthError) as exc:

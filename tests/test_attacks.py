@@ -507,3 +507,20 @@ def test_auth_settings_reach_every_node():
     cfg = load_config(None, ["auth.replay_window=64", "auth.max_future_s=0.5"])
     auth = runner.node_auth(cfg, Keyring.generate(), "vehicle")
     assert auth.policy.replay_window == 64 and auth.policy.max_future_us == 500_000
+
+
+def test_the_proxy_counts_a_node_alive_only_from_its_heartbeats():
+    """What ``srpt netem`` ends on (the vehicle gone): its token and its hop-tagged
+    heartbeats, so a token anyone may declare does not keep the proxy running."""
+    from common.clock import VirtualClock
+    from netem.models import LinkConfig
+    from netem.proxy import ProxyNode
+
+    proxy = ProxyNode(InMemoryBus().transport(), "pb", VirtualClock(), LinkConfig(),
+                      LinkConfig(), 1, auth=Auth.for_tests("pb", "netem"))
+    hb = encode(Heartbeat(sender="vehicle", seq=0, t_send_us=0))
+    for auth in (Auth(OTHER, "pb"), Auth.for_tests("pb")):
+        proxy.on_sample(keys.DOWN, "k", auth.sealer("hop/down").seal(
+            auth.sealer("e2e/down").seal(hb)))
+        assert proxy.beats.fresh("vehicle") == (auth.keyring is not OTHER)
+    assert proxy.stats()["downlink"]["rejected_by_reason"] == {"tag": 1}

@@ -118,15 +118,22 @@ def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals, keyring) -> 
     stop = signals.event
     losses = {node: PeerLoss(node) for node in ("vehicle", "operator")}
     own = {keys.alive(cfg.run_id, node): node for node in losses}  # theirs, not our relays
+    token = dict.fromkeys(losses, False)
+    was = dict.fromkeys(losses, False)
 
     def on_alive(key: str, alive: bool) -> None:
         node = own.get(key)
         if node is not None:
-            losses[node].on_change(node, alive)
+            token[node] = alive
 
     proxy = runner.make_proxy(cfg, transport, run_dir, keyring)
 
     def vehicle_gone() -> bool:
+        for node, loss in losses.items():  # alive: its token and its heartbeats (a token
+            now = token[node] and proxy.beats.fresh(node)  # anyone may declare)
+            if now != was[node]:
+                was[node] = now
+                loss.on_change(node, now)
         down_ended = proxy.dirs[keys.DOWN].final
         return losses["vehicle"].expired() and (not down_ended
                                                 or losses["operator"].expired())
