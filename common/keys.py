@@ -1,12 +1,12 @@
 """Zenoh key expressions, in one place, namespaced by run id (DESIGN.md).
 
 The delay proxy reads ``tx`` keys and writes ``rx`` keys, so no subscriber ever listens to
-undelayed traffic::
+undelayed traffic; what goes on the tx and rx keys is authenticated (``common/auth.py``)::
 
-    srpt/<run>/down/tx/<type>   vehicle  → proxy     (state, clock)
-    srpt/<run>/down/rx/<type>   proxy    → operator  (delivery, clock)
-    srpt/<run>/up/tx/<type>     operator → proxy     (ref, steer, clock)
-    srpt/<run>/up/rx/<type>     proxy    → vehicle   (delivery, clock)
+    srpt/<run>/down/tx/<type>   vehicle  → proxy     (state, clock, heartbeat)
+    srpt/<run>/down/rx/<type>   proxy    → operator  (delivery, clock, heartbeat)
+    srpt/<run>/up/tx/<type>     operator → proxy     (ref, steer, clock, heartbeat)
+    srpt/<run>/up/rx/<type>     proxy    → vehicle   (delivery, clock, heartbeat)
     srpt/<run>/telemetry/<node>/<channel>
     srpt/<run>/event/<node>
     srpt/<run>/alive/<node>             liveliness token of a node

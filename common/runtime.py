@@ -14,6 +14,12 @@ and each inbox the peers it depends on.
 A node whose peer disappears (liveliness) stops waiting for it and paces itself at real
 time until the peer is back, so a vehicle keeps running (and stops safely) when its
 operator dies.
+
+Every message is authenticated (:mod:`common.auth`): an :class:`Outbox` seals what it
+sends for the receiving end and for the proxy; an :class:`Inbox` applies only what the
+proxy sealed around a message its sender sealed, each once and within the time bounds,
+and takes promises and ends only from the stream's owner; a peer is alive while its token
+is there and its authenticated heartbeats arrive (:class:`Beats`, :class:`PeerWatch`).
 """
 
 from __future__ import annotations
