@@ -6,6 +6,10 @@ tcp/192.0.2.10:7447`` on the car's host and ``srpt operator --connect …`` on t
 operator's, all with the same ``--config`` (run id, mode, delay, seed). Each node writes
 its log into ``--run-dir`` (default ``<out_dir>/<run_id>``).
 
+Keys: ``srpt keys init keys.json`` once; give the vehicle and the operator that file and
+the proxy only its part (``srpt keys export keys.json --role netem netem-keys.json``),
+with ``--keys FILE`` (or ``auth.key_file``, or the file's text in ``$SRPT_KEYS``).
+
 Before it opens its session a node checks its part of the configuration
 (:func:`tools.preflight.check_node`); a node with ``--connect`` endpoints waits for one of
 them up to ``zenoh.startup_timeout_s``, then names them. A mistake is one line and exit 2.
@@ -43,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                        help="Zenoh endpoint to connect to")
         p.add_argument("--run-dir", type=Path, default=None, help="folder for this node's logs")
+        p.add_argument("--keys", type=Path, default=None, metavar="FILE",
+                       help="key file (srpt keys init; mode 0600); default auth.key_file, "
+                            "else $SRPT_KEYS")
         p.set_defaults(func=run_role, role=role)
 
 
@@ -57,6 +64,7 @@ def run_role(args: argparse.Namespace) -> int:
 
 
 def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
+    from common.auth import ENV_VAR, find_keyring
     from common.config import EndpointConfig, load_config, to_toml
     from tools import preflight
 
@@ -67,6 +75,11 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
                              connect=tuple(args.connect) if args.connect else ep.connect)
     cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, **{role: ep}))
     track = preflight.check_node(cfg, args.role)  # before any session or run folder
+    keyring = find_keyring(args.keys or cfg.auth.key_file)
+    if keyring is None:
+        raise ValueError(f"no keys: give --keys FILE (make one with 'srpt keys init FILE'), "
+                         f"auth.key_file, or ${ENV_VAR}")
+    keyring.for_role(args.role)  # names what a partial key file lacks, before any session
     run_dir = args.run_dir or Path(cfg.out_dir) / cfg.run_id
     run_dir.mkdir(parents=True, exist_ok=True)
     if not (run_dir / "config.toml").exists():
@@ -79,8 +92,9 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
         if not transport.wait_connected(timeout_s, signals.event):
             return _interrupted(args.role, signals, run_dir)
         if args.role == "netem":
-            return _run_proxy(cfg, transport, run_dir, signals)
-        return _run_node(args.role, cfg, transport, run_dir, timeout_s, signals, track)
+            return _run_proxy(cfg, transport, run_dir, signals, keyring)
+        return _run_node(args.role, cfg, transport, run_dir, timeout_s, signals, keyring,
+                         track)
     finally:
         transport.close()
 
@@ -92,7 +106,7 @@ def _interrupted(role: str, signals: StopSignals, run_dir: Path, t_s: float | No
     return EXIT_INTERRUPTED
 
 
-def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals) -> int:
+def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals, keyring) -> int:
     """The proxy until both directions end, a signal, or the vehicle's disappearance
     (:mod:`common.lifecycle`): at once if its stream had not ended, else when the
     operator's has ended or the operator has gone too (what is in flight goes out)."""
@@ -104,15 +118,22 @@ def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals) -> int:
     stop = signals.event
     losses = {node: PeerLoss(node) for node in ("vehicle", "operator")}
     own = {keys.alive(cfg.run_id, node): node for node in losses}  # theirs, not our relays
+    token = dict.fromkeys(losses, False)
+    was = dict.fromkeys(losses, False)
 
     def on_alive(key: str, alive: bool) -> None:
         node = own.get(key)
         if node is not None:
-            losses[node].on_change(node, alive)
+            token[node] = alive
 
-    proxy = runner.make_proxy(cfg, transport, run_dir)
+    proxy = runner.make_proxy(cfg, transport, run_dir, keyring)
 
     def vehicle_gone() -> bool:
+        for node, loss in losses.items():  # alive: its token and its heartbeats (a token
+            now = token[node] and proxy.beats.fresh(node)  # anyone may declare)
+            if now != was[node]:
+                was[node] = now
+                loss.on_change(node, now)
         down_ended = proxy.dirs[keys.DOWN].final
         return losses["vehicle"].expired() and (not down_ended
                                                 or losses["operator"].expired())
@@ -140,14 +161,14 @@ def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals) -> int:
 
 
 def _run_node(role: str, cfg, transport, run_dir: Path, timeout_s: float,
-              signals: StopSignals, track=None) -> int:
+              signals: StopSignals, keyring, track=None) -> int:
     """The vehicle or the operator (on ``track``, None: the run's) until its end or a
     signal."""
     from common.runtime import run_node
     from tools import runner
 
     make = runner.make_vehicle if role == "vehicle" else runner.make_operator
-    node = make(cfg, transport, run_dir, track=track)
+    node = make(cfg, transport, run_dir, keyring, track=track)
     try:
         run_node(node, timeout_s, signals.event)  # (a stop mid-run still calls finish())
         interrupted = signals.signum is not None and node.next_tick_us() is not None

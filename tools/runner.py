@@ -115,27 +115,56 @@ def prepare_run(cfg: RunConfig) -> tuple[RunConfig, Path]:
     return cfg, run_dir
 
 
-def make_proxy(cfg: RunConfig, transport, run_dir: Path | None):
+def run_keyring(cfg: RunConfig):
+    """The run's keys (:mod:`common.auth`): ``auth.key_file``, else ``$SRPT_KEYS``, else a
+    fresh secret for this run only (never written anywhere)."""
+    from common.auth import Keyring, find_keyring
+
+    return find_keyring(cfg.auth.key_file) or Keyring.generate()
+
+
+def node_auth(cfg: RunConfig, keyring, role: str):
+    """``role``'s part of ``keyring`` for this run, with the run's freshness policy."""
+    from common.auth import Auth
+
+    return Auth(keyring.for_role(role), cfg.run_id, cfg.auth.policy())
+
+
+def node_env(keyring, role: str, base: dict | None = None) -> dict[str, str]:
+    """The environment of ``role``'s process: ``base`` (default ours) with ``role``'s part of
+    ``keyring`` in ``$SRPT_KEYS`` (no key goes on a command line or into the run folder)."""
+    from common.auth import ENV_VAR
+
+    env = dict(os.environ if base is None else base, PYTHONUNBUFFERED="1")
+    env[ENV_VAR] = keyring.for_role(role).dumps()
+    return env
+
+
+def make_proxy(cfg: RunConfig, transport, run_dir: Path | None, keyring):
     from common.clock import make_clock
     from netem.presets import link_pair_config
     from netem.proxy import ProxyNode
 
     down, up = link_pair_config(cfg.delay)
     return ProxyNode(transport, cfg.run_id, make_clock(cfg.clock, cfg.wall_origin_unix_us),
-                     down, up, cfg.seed, run_dir / "netem.log" if run_dir else None)
+                     down, up, cfg.seed, run_dir / "netem.log" if run_dir else None,
+                     auth=node_auth(cfg, keyring, "netem"))
 
 
-def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, plant=None, nmpc=None,
-                 track: Track | None = None):
+def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, keyring, plant=None,
+                 nmpc=None, track: Track | None = None):
     from vehicle_side.node import VehicleNode
 
-    return VehicleNode(cfg, transport, run_dir, track or load_track(cfg), plant, nmpc)
+    return VehicleNode(cfg, transport, run_dir, track or load_track(cfg), plant, nmpc,
+                       auth=node_auth(cfg, keyring, "vehicle"))
 
 
-def make_operator(cfg: RunConfig, transport, run_dir: Path | None, track: Track | None = None):
+def make_operator(cfg: RunConfig, transport, run_dir: Path | None, keyring,
+                  track: Track | None = None):
     from operator_side.node import OperatorNode
 
-    return OperatorNode(cfg, transport, run_dir, track or load_track(cfg))
+    return OperatorNode(cfg, transport, run_dir, track or load_track(cfg),
+                        auth=node_auth(cfg, keyring, "operator"))
 
 
 def write_json(path: Path, data: dict) -> None:
@@ -146,10 +175,12 @@ def write_json(path: Path, data: dict) -> None:
 
 def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None,
                   telemetry_log: bool = False, stop: threading.Event | None = None,
-                  track: Track | None = None) -> dict:
+                  track: Track | None = None, keyring=None, bus=None) -> dict:
     """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too;
     ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`; ``track``: the
-    run's track if loaded already).
+    run's track if loaded already; ``keyring``: the run's keys, default
+    :func:`run_keyring`; ``bus``: an :class:`InMemoryBus` to use, on which a test may
+    listen and attack).
 
     Returns the nodes' results as :func:`summarize` takes them: ``{"vehicle": ...,
     "operator": ..., "netem": ...}``; if ``stop`` was set before the vehicle's end, the
@@ -158,7 +189,7 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
     from common.runtime import run_node, run_virtual_inprocess
     from common.transport import InMemoryBus
 
-    bus = InMemoryBus()
+    bus = bus or InMemoryBus()
     bridge = None
     recorder = _telemetry_recorder(cfg, run_dir, bus.transport()) if telemetry_log else None
     track = track or load_track(cfg)  # immutable: one for all in this process
@@ -166,9 +197,10 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
         from tools.viz import start_bridge
 
         bridge = start_bridge(viz, cfg.run_id, track, bus.transport())
-    proxy = make_proxy(cfg, bus.transport(), run_dir)
-    vehicle = make_vehicle(cfg, bus.transport(), run_dir, plant, nmpc, track)
-    operator = make_operator(cfg, bus.transport(), run_dir, track)
+    keyring = keyring or run_keyring(cfg)
+    proxy = make_proxy(cfg, bus.transport(), run_dir, keyring)
+    vehicle = make_vehicle(cfg, bus.transport(), run_dir, keyring, plant, nmpc, track)
+    operator = make_operator(cfg, bus.transport(), run_dir, keyring, track)
     proxy.start()
     results: dict = {}
     try:
@@ -221,7 +253,7 @@ def node_command(role: str, run_dir: Path) -> list[str]:
 
 def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                   viz=None, telemetry_log: bool = False,
-                  stop: threading.Event | None = None) -> bool:
+                  stop: threading.Event | None = None, keyring=None) -> bool:
     """The three nodes as separate processes talking over Zenoh on loopback.
 
     The three start at once, none waits for another to be built: each opens its session
@@ -240,20 +272,26 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
 
     ``viz``: also an ``srpt viz`` process (a Zenoh client of the proxy), started before the
     vehicle and the operator so that it sees their first samples; ``telemetry_log``: a
-    telemetry recorder in this process, a Zenoh client of the proxy too.
+    telemetry recorder in this process, a Zenoh client of the proxy too. ``keyring``: the
+    run's keys (default :func:`run_keyring`); each node gets its part in its environment.
     """
+    from common.auth import ENV_VAR
+
     timeout_s = timeout_s or 600.0
     procs: dict[str, subprocess.Popen] = {}
     from tools.cli_common import LAUNCHER_ENV
 
-    env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
+    keyring = keyring or run_keyring(cfg)
+    env = {k: v for k, v in os.environ.items() if k != ENV_VAR}  # the viewer gets no key
+    env.update(PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
     viz_proc = recorder = rec_transport = None
     grace_s = FAIL_GRACE_S  # how the nodes left running are stopped at the end
     try:
         for role in ROLES:
             with open(run_dir / f"{role}.stderr", "w") as err:
                 procs[role] = subprocess.Popen(node_command(role, run_dir), stdout=err,
-                                               stderr=subprocess.STDOUT, env=env,
+                                               stderr=subprocess.STDOUT,
+                                               env=node_env(keyring, role, env),
                                                process_group=0)
             if role == "netem" and telemetry_log:
                 from tools.viz_process import connectable, open_viewer_transport
@@ -395,6 +433,11 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
     ``interrupted``: the run was stopped before its end (the vehicle's result may then
     be missing: its trajectory file is scored instead); the summary says so, as it does
     when the vehicle's result is marked interrupted.
+
+    ``messages.rejected`` counts every message rejected (by a node or the proxy), its
+    reasons in ``rejections.by_reason``; ``rejections.duplicates`` the copies of a message
+    the link model duplicated that the receivers' replay windows kept from being applied
+    again (not rejections: they are not counted in ``messages.delivered`` either).
     """
     if results is None:
         results = {"vehicle": _read_json(run_dir / "vehicle_result.json"),
@@ -411,6 +454,12 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
                   for d in ("downlink", "uplink"))
     rejected = (vm.get("rejected", 0) + om.get("rejected", 0)
                 + sum(net.get(d, {}).get("rejected", 0) for d in ("downlink", "uplink")))
+    by_reason: dict[str, int] = {}
+    for counts in (vm.get("rejections", {}), om.get("rejections", {}),
+                   *(net.get(d, {}).get("rejected_by_reason", {}) for d in ("downlink", "uplink"))):
+        for reason, n in counts.items():
+            by_reason[reason] = by_reason.get(reason, 0) + n
+    duplicates = by_reason.pop("duplicate", 0)
     summary = {
         "mode": cfg.mode,
         "delay": cfg.delay,
@@ -440,6 +489,8 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
             "rejected": rejected,
             "stale": vm.get("stale", 0) + om.get("stale", 0),
         },
+        "rejections": {"by_reason": dict(sorted(by_reason.items())),
+                       "duplicates": duplicates},
         "safe_stops": veh["safe_stops"],
         "off_road": veh.get("off_road"),  # None without a road width (common.road)
         "nmpc": veh["nmpc"],
@@ -475,13 +526,15 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     from tools.preflight import check_run
 
     track = check_run(cfg)
+    keyring = run_keyring(cfg)  # a bad key file is an error before any folder or node
     cfg, run_dir = prepare_run(cfg)
     t0 = time.perf_counter()
     results = None
     interrupted = False
     if cfg.transport == "inprocess":
-        results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log, stop, track)
+        results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log, stop, track,
+                                keyring)
     else:
         interrupted = run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log,
-                                    stop=stop)
+                                    stop=stop, keyring=keyring)
     return summarize(cfg, run_dir, time.perf_counter() - t0, results, interrupted)
