@@ -28,6 +28,14 @@ from common.zenoh_transport import ZenohConfig, ZenohTransport
 from tools import preflight, runner
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def _keys(monkeypatch):
+    """Standalone nodes take their keys from $SRPT_KEYS (srpt run gives each its own)."""
+    from common.auth import ENV_VAR, Keyring
+
+    monkeypatch.setenv(ENV_VAR, Keyring.generate().dumps())
 LONG = ["vehicle.s_end_m=1000.0", "vehicle.off_course_m=0.0"]
 """A run that drives on until its time limit (never completes, never leaves the course)."""
 
