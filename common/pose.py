@@ -46,7 +46,7 @@ def wrap_angle(a):
     The exact IEEE remainder (``math.remainder``), so angles already in (−π, π] come
     back bit-identical; −π maps to +π.
     """
-    if np.ndim(a) == 0:
+    if isinstance(a, float | int) or np.ndim(a) == 0:  # (a Python or numpy float, an int)
         return _wrap_one(float(a))
     return _wrap_each(np.asarray(a, dtype=float)).astype(float)
 
@@ -64,7 +64,11 @@ class Pose2:
     yaw_rad: float
 
     def __post_init__(self) -> None:
-        for name in ("x_m", "y_m", "yaw_rad"):
+        x, y, yaw = self.x_m, self.y_m, self.yaw_rad
+        if (type(x) is float and type(y) is float and type(yaw) is float
+                and x - x + y - y + yaw - yaw == 0.0):  # all plain floats, none inf or NaN
+            return
+        for name in ("x_m", "y_m", "yaw_rad"):  # convert, or name what is wrong
             v = getattr(self, name)
             if type(v) is not float:  # store plain floats (not numpy scalars, not ints)
                 if isinstance(v, bool) or not isinstance(

@@ -77,7 +77,6 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     import sys
 
     from common.config import load_config
-    from common.metrics import format_region_table
     from tools import runner
 
     cfg = load_config(args.config, args.overrides, mode=args.mode, delay=args.delay,
@@ -95,6 +94,8 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     except runner.NodeFailed as exc:  # the node's own message, no launcher traceback
         print(f"srpt run: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR if exc.user_error else EXIT_NODE_FAILED
+    from common.metrics import format_region_table  # numpy: after the node processes started
+
     text = jsonio.dumps(summary, indent=2)
     if args.summary:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
