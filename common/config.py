@@ -77,6 +77,69 @@ class EkfConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """Estimator safety (``vehicle_side.safety``), table ``[vehicle.safety]``: an EKF
+    divergence monitor that stops the car, and a speed guard on the raw wheel-speed reading.
+
+    The derivations of the defaults (measured on the paper's laps) are in
+    ``vehicle_side/safety.py`` and the README's section "Estimator safety"."""
+
+    monitor: bool = True
+    """srpt-ekf: stop in lane, for the rest of the run, when the EKF has diverged (the
+    windowed NIS or the wheel speed against the estimate is past its gate)."""
+    nis_window_s: float = 0.5
+    """Window of the NIS gate and of the wheel-speed comparison, s."""
+    nis_false_alarm: float = 1e-6
+    """α: the probability that the windowed NIS of a filter whose innovations have
+    covariance ``nis_inflation`` × S passes the gate, per window."""
+    nis_inflation: float = 50.0
+    """κ ≥ 1: the innovation covariance tolerated, as a multiple of the filter's own S (1 is
+    the textbook consistency test; the paper's noise sets measure up to ~16, see
+    vehicle_side.safety)."""
+    vx_gap_mps: float = 0.5
+    """Wheel speed against the estimate: the tolerated |mean(reading − estimated V_x)| over
+    the window, m/s, plus ``vx_gap_rel`` × the mean reading."""
+    vx_gap_rel: float = 0.05
+    """Relative part of the wheel-speed gate, - (the noise sets' gain error: 5 %)."""
+    speed_guard: bool = True
+    """Cap the acceleration demand so that the (filtered) wheel-speed reading stays below
+    ``wheel_speed_gain_min`` × (``speed_limit_ratio`` − ``speed_guard_margin``) × V_Ref."""
+    speed_limit_ratio: float = 1.05
+    """Bound on the actual speed the guard keeps, as a multiple of V_Ref, -."""
+    speed_guard_margin: float = 0.005
+    """Below the bound where the guard aims (filter lag, noise), as a multiple of V_Ref, -."""
+    wheel_speed_gain_min: float = 1.0
+    """Smallest gain of the wheel-speed reading against the actual speed the guard must
+    hold the bound for, -: a reading that reads high (the noise sets' 1.05) only makes the
+    guard act earlier; one that reads low needs this below 1 (measured: below ~1.0 the
+    guard would bind in normal laps of the 1.05-gain noise sets)."""
+    speed_guard_gain_1ps: float = 8.0
+    """Gain of the cap: a ≤ gain × (limit − filtered reading), 1/s."""
+    speed_guard_window_s: float = 0.1
+    """Moving mean of the wheel-speed readings the guard acts on, s."""
+
+    def __post_init__(self):
+        _positive(self, "nis_window_s", "nis_false_alarm", "nis_inflation", "vx_gap_mps",
+                  "speed_limit_ratio", "wheel_speed_gain_min", "speed_guard_gain_1ps",
+                  "speed_guard_window_s")
+        _non_negative(self, "vx_gap_rel", "speed_guard_margin")
+        for name in ("nis_window_s", "speed_guard_window_s"):
+            if getattr(self, name) < 0.01:
+                raise ValueError(f"{name} must be ≥ 0.01 s (one 10 ms tick), got "
+                                 f"{getattr(self, name)!r}")
+        if not self.nis_false_alarm < 0.5:
+            raise ValueError(f"nis_false_alarm must be < 0.5, got {self.nis_false_alarm!r}")
+        if self.nis_inflation < 1.0:
+            raise ValueError(f"nis_inflation must be ≥ 1, got {self.nis_inflation!r}")
+        if not 0.5 <= self.wheel_speed_gain_min <= 1.5:
+            raise ValueError("wheel_speed_gain_min must be in [0.5, 1.5], got "
+                             f"{self.wheel_speed_gain_min!r}")
+        if not self.speed_limit_ratio - self.speed_guard_margin > 1.0:
+            raise ValueError("speed_limit_ratio − speed_guard_margin must be > 1: the guard "
+                             "would hold the car below V_Ref in every lap")
+
+
+@dataclass(frozen=True)
 class VehicleNodeConfig:
     """The vehicle node's schedule and safety settings."""
 
@@ -103,6 +166,8 @@ class VehicleNodeConfig:
     """SRPT: the NMPC's cost weights, table ``[vehicle.nmpc]``."""
     ekf: EkfConfig = field(default_factory=EkfConfig)
     """srpt-ekf: the EKF's process noise, table ``[vehicle.ekf]``."""
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    """Estimator safety: divergence monitor and speed guard, table ``[vehicle.safety]``."""
 
     def __post_init__(self):
         _positive(self, "speed_kph", "state_rate_hz", "watchdog_timeout_s",

@@ -295,6 +295,7 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
             "stale": vm.get("stale", 0) + om.get("stale", 0),
         },
         "safe_stops": veh["safe_stops"],
+        "safety": veh.get("safety"),  # estimator safety (vehicle_side.safety)
         "off_road": veh.get("off_road"),  # None without a road width (common.road)
         "nmpc": veh["nmpc"],
         "compute_s": veh["compute_s"],

@@ -6,7 +6,8 @@ own the physics, :mod:`vehicle_side.stack`):
 1. take the uplink deliveries due; keep the newest by send time, count the others stale;
 2. watchdog: no valid uplink message for ``watchdog_timeout_s``, or an NMPC that failed
    repeatedly → safe stop (the stack decelerates at ``safe_stop_decel_mps2`` while its lane
-   keeper holds the lane); resume when messages return;
+   keeper holds the lane); resume when messages return; an estimator fault
+   (:mod:`vehicle_side.safety`) → safe stop for good, and the run ends once the car stands;
 3. publish the estimate and the actual pose (oracle) if due (30 Hz: the first tick at or
    after each 1/30 s);
 4. one :meth:`~vehicle_side.stack.VehicleStack.step`, recorded by
@@ -27,6 +28,7 @@ from common.messages import ReferencePose, SteerCommand, VehicleState
 from common.runtime import Delivered, Node
 from common.track import Track
 from common.transport import Transport
+from vehicle_side import safety
 from vehicle_side.nmpc import Nmpc
 from vehicle_side.plant import Plant
 from vehicle_side.recorder import VehicleRecorder, ekf_values, nmpc_values, vehicle_values
@@ -87,8 +89,9 @@ class VehicleNode(Node):
                 self.newest, self._newest_taken_us, self.last_valid_us = d, t_us, t_us
             else:
                 self.stale += 1
+        fault = self.state.safety.monitor.fault
         self.safe_stop, change = self.watchdog.check(self.safe_stop, t_us, self.last_valid_us,
-                                                     self.state.nmpc_stop)
+                                                     self.state.nmpc_stop, fault)
         if change is not None:
             self.safe_stops += change[0] == "safe_stop"
             self.event(*change)
@@ -120,10 +123,14 @@ class VehicleNode(Node):
         self._tick_us = t_us + TICK_US
         s, dy = out.proj.s_m, abs(out.proj.dy_m)
         off = self.vc.off_course_m > 0 and dy > self.vc.off_course_m
-        if s >= self.s_end or self._tick_us > self.max_time_us or off:
+        held = fault and self.safe_stop and safety.stopped(self.state.safety.guard)
+        if s >= self.s_end or self._tick_us > self.max_time_us or off or held:
             self.completed, self.done, self.off_course = s >= self.s_end and not off, True, off
             if off:
                 self.event("info", f"off course: |dY| = {dy:.1f} m at s = {s:.1f} m; run ended")
+            elif held:
+                self.event("info", f"stopped after an estimator fault at s = {s:.1f} m; "
+                                   "run ended")
 
     def result(self) -> dict:
         """The vehicle's part of the run summary (the machine-dependent fields are those in
@@ -131,6 +138,7 @@ class VehicleNode(Node):
         return {"completed": self.completed, "off_course": self.off_course,
                 "sim_time_s": float(self._tick_us / 1e6),
                 **self.recorder.summary(self.track, self.cfg), "safe_stops": self.safe_stops,
+                "safety": safety.safety_summary(self.state.safety, self.stack.safety),
                 "vehicle_messages": {"sent": self.down.sent, "processed": self.processed,
                                      "stale": self.stale, "rejected": self.inbox.rejected},
                 "events": [list(e) for e in self.events],

@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.config import RunConfig
+from common.config import RunConfig, SafetyConfig
 from common.lookahead import LookaheadParams, lookahead_steer
 from common.messages import ReferencePose, SteerCommand
 from common.pose import Pose2
@@ -34,7 +34,14 @@ from vehicle_side.environment import RoadEnvironment
 from vehicle_side.nmpc import NMPC_RATE_HZ, NS, Nmpc, NmpcParams, NmpcResult, NmpcState
 from vehicle_side.params import VehicleParams
 from vehicle_side.plant import N_OUTPUTS, Plant, S, Y, initial_state, rate_input, target_input
-from vehicle_side.sensors import NoiseConfig, SensorTruth, measure, noise_set
+from vehicle_side.safety import (
+    SafetyLimits,
+    SafetyState,
+    guard_apply,
+    guard_observe,
+    monitor_update,
+)
+from vehicle_side.sensors import Meas, NoiseConfig, SensorTruth, measure, noise_set
 
 TICK_US = 10_000
 """Base tick of the vehicle, µs (100 Hz: sensors, EKF update, low-level control)."""
@@ -48,6 +55,7 @@ _SX, _SY, _SYAW, _SU, _SV, _SR, _SSTEER = map(int, (S.X, S.Y, S.YAW, S.U, S.V, S
 _YSTEER_RATE, _YAY, _YFYF, _YFYR = map(int, (Y.STEER_RATE, Y.AY, Y.FY_FRONT, Y.FY_REAR))
 _NX, _NY, _NYAW, _NVX, _NVY, _NR, _NSTEER = map(int, (NS.X, NS.Y, NS.YAW, NS.VX, NS.VY, NS.R,
                                                      NS.STEER))
+_MVX, _EVX = int(Meas.VX), int(EX.VX)
 _EX = [int(i) for i in (EX.X, EX.Y, EX.YAW, EX.VX, EX.BETA, EX.YAW_RATE, EX.FY_F, EX.FY_R,
                         EX.STEER)]
 
@@ -129,6 +137,8 @@ class StackState(NamedTuple):
     """The same for the lane keeper's look-ahead point."""
     history: tuple[tuple[int, float, float, float], ...] = ()
     """SRPT: (t_us, x, y, ψ) of the estimate at each tick, the last :data:`HISTORY_TICKS`."""
+    safety: SafetyState = SafetyState()
+    """The divergence monitor and the speed guard (:mod:`vehicle_side.safety`)."""
 
 
 class StepOutput(NamedTuple):
@@ -167,7 +177,8 @@ class VehicleStack:
                  safe_stop_decel_mps2: float, plant: Plant | None = None,
                  nmpc: Nmpc | None = None, noise: NoiseConfig | None = None,
                  ekf_params: EkfParams | None = None,
-                 lane_keeper: LookaheadParams | None = None):
+                 lane_keeper: LookaheadParams | None = None,
+                 safety: SafetyConfig | None = None):
         self.mode = mode
         self.srpt = mode.startswith("srpt")
         self.track = track
@@ -185,6 +196,8 @@ class VehicleStack:
         self.lane_keeper = lane_keeper or LookaheadParams()
         self.v_ref = v_ref_mps
         self.safe_stop_decel = safe_stop_decel_mps2
+        self.safety = SafetyLimits.from_config(safety or SafetyConfig(), v_ref_mps,
+                                               TICK_US / 1e6, with_ekf=mode == "srpt-ekf")
 
     @classmethod
     def from_config(cls, cfg: RunConfig, track: Track, plant: Plant | None = None,
@@ -202,7 +215,7 @@ class VehicleStack:
             ekf_params = EkfParams.from_noise(noise, vehicle=plant.params,
                                               q_diag=vc.ekf.q_diag)
         return cls(cfg.mode, track, vc.speed_kph / 3.6, vc.safe_stop_decel_mps2, plant,
-                   nmpc if srpt else None, noise, ekf_params)
+                   nmpc if srpt else None, noise, ekf_params, safety=vc.safety)
 
     def initial(self) -> StackState:
         """At the track's start, at V_Ref; an EKF that knows where it is and how fast."""
@@ -276,45 +289,59 @@ class VehicleStack:
                                                    "times in a row"))
         xl = state.xl
         lk_hint = state.lk_hint
+        ff = None  # the running-resistance feed-forward: SRPT's rate input only
         if safe_stop:
             steer, la = lookahead_steer(self.track, xl[_SX], xl[_SY], xl[_SYAW], xl[_SU],
                                         side_slip_rad(xl[_SU], xl[_SV]), self.lane_keeper,
                                         lk_hint)
             lk_hint = la.index
             accel = max(-self.safe_stop_decel, min(0.0, -self.hold.gain_1ps * xl[_SU]))
-            u = target_input(steer, accel, p=self.params)
         elif self.srpt:
             steer, accel = u_nmpc
             # the low-level longitudinal controller adds the running resistance, so that
             # the car accelerates as commanded (the NMPC's and the EKF's models have none)
             ff = self.hold.resistance_mps2 * min(max(xl[_SU], 0.0), 1.0)
-            u = rate_input(steer, accel + ff)
         else:
             if isinstance(command, SteerCommand):
                 steer = command.steer_rad
                 accel = self.hold.accel(xl[_SU], min(command.speed_mps, self.v_ref))
             else:
                 steer, accel = 0.0, self.hold.accel(xl[_SU], self.v_ref)
-            u = target_input(steer, accel, p=self.params)
+        # -- estimator safety (vehicle_side.safety): the speed guard caps the demand,
+        # whatever computed it, from the raw wheel-speed readings
+        monitor, guard = state.safety
+        accel, guard, event = guard_apply(guard, self.safety, accel)
+        if event is not None:
+            events.append(event)
+        u = (target_input(steer, accel, p=self.params) if ff is None
+             else rate_input(steer, accel + ff))
         t2 = time.perf_counter()
         x, y = self.plant.step(state.x, u, env)
         t3 = time.perf_counter()
         xl, yl = x.tolist(), y.tolist()
         if not math.isfinite(sum(xl)):  # a NaN or an inf anywhere makes the sum one
             raise FloatingPointError(f"vehicle: plant state not finite at t = {t_us} µs")
-        ekf, reset = state.ekf, False
+        ekf, reset, reading = state.ekf, False, xl[_SU]  # ideal wheel speed without sensors
         if ekf is not None:  # sensors at 100 Hz (SPEC §4), then the EKF
             truth = SensorTruth(yl[_YAY], xl[_SR], xl[_SU], xl[_SSTEER])
             z = measure(truth.to_array(), self.noise, rng)
+            reading = float(z[_MVX])
             # inputs: the commanded acceleration and the steer rate the actuator applied
             ekf, info = step_10ms(ekf, ekf_input(yl[_YSTEER_RATE], accel), z,
                                   self.ekf_params)
             if info.reset:
                 reset = True
                 events.append(("info", f"EKF reset: {info.reset}"))
+            if info.updated:  # estimator safety: the divergence monitor
+                monitor, event = monitor_update(monitor, self.safety, t_us, info.nis, reading,
+                                                float(ekf.x[_EVX]))
+                if event is not None:
+                    events.append(event)
+        guard = guard_observe(guard, self.safety, reading)
         t4 = time.perf_counter()
         new = _new_tuple(StackState, (x, xl, yl, ekf, nmpc_state, u_nmpc, nmpc_stop, last_solve,
-                                      proj.index, lk_hint, history))
+                                      proj.index, lk_hint, history,
+                                      _new_tuple(SafetyState, (monitor, guard))))
         return new, _new_tuple(StepOutput, (proj, steer, accel, res, ref, tuple(events),
                                             unplaceable, reset, stopped, t1 - t0, t3 - t2,
                                             t4 - t3 if ekf is not None else 0.0))

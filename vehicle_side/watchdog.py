@@ -1,5 +1,6 @@
 """The vehicle's safety watchdog: stop in lane when the operator falls silent (SPEC, DESIGN
-principle 7) or the NMPC fails repeatedly; resume when both are fine again."""
+principle 7) or the NMPC fails repeatedly, resume when both are fine again; stop for good
+on an estimator fault (:mod:`vehicle_side.safety`: a diverged EKF does not come back)."""
 
 from __future__ import annotations
 
@@ -13,9 +14,16 @@ class Watchdog:
     timeout_s: float
     """Safe stop when no valid uplink message arrived for longer than this, s."""
 
-    def check(self, safe_stop: bool, t_us: int, last_valid_us: int, nmpc_stop: bool
-              ) -> tuple[bool, tuple[str, str] | None]:
-        """(safe stop, the (kind, text) of an event if the decision changed)."""
+    def check(self, safe_stop: bool, t_us: int, last_valid_us: int, nmpc_stop: bool,
+              fault: str = "") -> tuple[bool, tuple[str, str] | None]:
+        """(safe stop, the (kind, text) of an event if the decision changed).
+
+        ``fault``: the estimator fault latched by the stack ("" if none): a safe stop for
+        the rest of the run, whatever the uplink does.
+        """
+        if fault:
+            return True, (None if safe_stop else ("safe_stop", f"{fault}: stopping in lane "
+                                                               "for the rest of the run"))
         silent = t_us - last_valid_us > self.timeout_s * 1e6
         if (silent or nmpc_stop) and not safe_stop:
             why = (f"no valid uplink message for {(t_us - last_valid_us) / 1e3:.0f} ms"
