@@ -113,6 +113,10 @@ class SafetyConfig:
     hold the bound for, -: a reading that reads high (the noise sets' 1.05) only makes the
     guard act earlier; one that reads low needs this below 1 (measured: below ~1.0 the
     guard would bind in normal laps of the 1.05-gain noise sets)."""
+    speed_guard_hold_ratio: float = 1.02
+    """Once the cap has bound, the guard holds the reading at ``wheel_speed_gain_min`` ×
+    this × V_Ref instead, until the demand has stayed below the cap for 0.5 s (hysteresis:
+    the noise of a reading held at the limit would carry the car past the bound), -."""
     speed_guard_gain_1ps: float = 8.0
     """Gain of the cap: a ≤ gain × (limit − filtered reading), 1/s."""
     speed_guard_window_s: float = 0.1
@@ -121,7 +125,7 @@ class SafetyConfig:
     def __post_init__(self):
         _positive(self, "nis_window_s", "nis_false_alarm", "nis_inflation", "vx_gap_mps",
                   "speed_limit_ratio", "wheel_speed_gain_min", "speed_guard_gain_1ps",
-                  "speed_guard_window_s")
+                  "speed_guard_window_s", "speed_guard_hold_ratio")
         _non_negative(self, "vx_gap_rel", "speed_guard_margin")
         for name in ("nis_window_s", "speed_guard_window_s"):
             if getattr(self, name) < 0.01:
@@ -137,6 +141,9 @@ class SafetyConfig:
         if not self.speed_limit_ratio - self.speed_guard_margin > 1.0:
             raise ValueError("speed_limit_ratio − speed_guard_margin must be > 1: the guard "
                              "would hold the car below V_Ref in every lap")
+        if not self.speed_guard_hold_ratio <= self.speed_limit_ratio - self.speed_guard_margin:
+            raise ValueError("speed_guard_hold_ratio must be ≤ speed_limit_ratio − "
+                             "speed_guard_margin (it holds below where the guard engages)")
 
 
 @dataclass(frozen=True)

@@ -33,22 +33,32 @@ the gate at 310, 3.0 times the worst normal window; on μ = 0.1 the window's mea
 worst normal window (0.27 m/s, noise sets with the 1.05 gain).
 
 The χ² quantile is Wilson and Hilferty's cube-root normal approximation, with the normal
-quantile of the standard library (no scipy at run time: DESIGN, issue 12 item 7); its
-error against ``scipy.stats.chi2.ppf`` is below 0.1 % for mN ≥ 40 (tests).
+quantile of the standard library (no scipy at run time: DESIGN, issue 12 item 7). Against
+``scipy.stats.chi2.ppf`` at 1 − α = 1 − 10⁻⁶ it is 0.06 % high for mN = 200 (the default
+window), 0.5 % for mN = 40 (tests): on the side of fewer false alarms.
 
 **Speed guard** (every mode). It reads the raw wheel speed — the speed encoder's
 reading in srpt-ekf (noise, gain error), the actual speed in lad and srpt-actual (whose
 sensors are ideal) — never the estimate, and caps the acceleration demand (NMPC, speed
 hold or safe stop alike) at ``gain · (limit − r̄)``, r̄ the mean of the readings over
 ``speed_guard_window_s``, limit = ``wheel_speed_gain_min · (speed_limit_ratio −
-speed_guard_margin) · V_Ref``. A reading r = g v with g ≥ ``wheel_speed_gain_min`` keeps
-the actual speed v ≤ r / g_min ≤ ``speed_limit_ratio`` · V_Ref; a reading that is high
-(the noise sets' g = 1.05) only makes the guard act sooner. It must not act in normal
-laps: there the NMPC holds the *estimate*, which follows the reading, near V_Ref, so r̄
-reaches 1.048 V_Ref (1.05-gain sets at the start, measured) and the default limit,
-1.045 V_Ref with gain 8 s⁻¹, leaves the NMPC's demand uncapped by ≥ 0.1 m/s² in all 30
-laps; a ``wheel_speed_gain_min`` below 1 (a reading that may be low) moves the limit
-below what those laps reach.
+speed_guard_margin) · V_Ref``; once the cap has bound, the limit drops to the hold speed
+``wheel_speed_gain_min · speed_guard_hold_ratio · V_Ref`` until the demand has stayed
+under the cap for :data:`RELEASE_S` (hysteresis). A reading r = g v with g ≥
+``wheel_speed_gain_min`` keeps the actual speed v ≤ r / g_min; a reading that is high
+(the noise sets' g = 1.05) only makes the guard act sooner.
+
+The guard must not act in normal laps, and the gain error squeezes it: there the NMPC
+holds the *estimate*, which follows the reading, near V_Ref, so with g = 1.05 r̄ reaches
+1.048 V_Ref (at the start, where the car is at V_Ref exactly; ~1.04 V_Ref later, the
+EKF's V_x sitting 0.25 m/s under the reading). Measured on the 18 laps of noise sets 1,
+2 and 5: a limit of 1.045 V_Ref with gain 8 s⁻¹ leaves the NMPC's demand uncapped by
+≥ 0.116 m/s² in all of them; 1.0425 V_Ref caps one tick, 1.04 V_Ref 32 ticks. A reading
+held at 1.045 V_Ref with g = 1 would let the encoder's noise (σ 0.083 m/s) carry the car
+to 1.055 V_Ref (measured, estimate forced wrong): hence the lower hold speed, 1.02
+V_Ref, once engaged, which normal laps never reach. A ``wheel_speed_gain_min`` below 1
+(a reading that may read low) lowers both and would cap normal laps of the 1.05-gain
+noise sets.
 """
 
 from __future__ import annotations
@@ -99,7 +109,9 @@ class SafetyLimits:
     guard: bool
     """The speed guard caps the demand (``[vehicle.safety] speed_guard``)."""
     guard_limit_mps: float
-    """Where the guard holds the filtered wheel-speed reading, m/s."""
+    """Below this the guard leaves the filtered wheel-speed reading free, m/s."""
+    guard_hold_mps: float
+    """Where it holds the reading once engaged, m/s."""
     guard_gain_1ps: float
     guard_window: int
     """Readings in the guard's moving mean, -."""
@@ -119,6 +131,8 @@ class SafetyLimits:
                    guard=cfg.speed_guard,
                    guard_limit_mps=cfg.wheel_speed_gain_min * v_ref_mps
                    * (cfg.speed_limit_ratio - cfg.speed_guard_margin),
+                   guard_hold_mps=cfg.wheel_speed_gain_min * v_ref_mps
+                   * cfg.speed_guard_hold_ratio,
                    guard_gain_1ps=cfg.speed_guard_gain_1ps,
                    guard_window=max(1, round(cfg.speed_guard_window_s / tick_s)),
                    bound_mps=cfg.speed_limit_ratio * v_ref_mps,
@@ -201,10 +215,12 @@ def guard_observe(g: GuardState, lim: SafetyLimits, reading_mps: float) -> Guard
 
 
 def guard_cap(g: GuardState, lim: SafetyLimits) -> float:
-    """Ceiling on the acceleration demand, m/s² (inf before the first reading or off)."""
+    """Ceiling on the acceleration demand, m/s² (inf before the first reading or off):
+    gain × (limit − r̄), the limit the hold speed while engaged."""
     if not lim.guard or not g.readings:
         return math.inf
-    return lim.guard_gain_1ps * (lim.guard_limit_mps - sum(g.readings) / len(g.readings))
+    target = lim.guard_hold_mps if g.engaged else lim.guard_limit_mps
+    return lim.guard_gain_1ps * (target - sum(g.readings) / len(g.readings))
 
 
 def guard_apply(g: GuardState, lim: SafetyLimits, accel_mps2: float
@@ -225,7 +241,8 @@ def guard_apply(g: GuardState, lim: SafetyLimits, accel_mps2: float
         mean = sum(g.readings) / len(g.readings)
         event = ("fallback", f"speed guard: wheel speed {mean:.2f} m/s near its limit "
                                 f"{lim.guard_limit_mps:.2f} m/s: acceleration demand "
-                                f"{accel_mps2:.2f} capped at {cap:.2f} m/s²")
+                                f"{accel_mps2:.2f} capped at {cap:.2f} m/s², holding "
+                                f"{lim.guard_hold_mps:.2f} m/s")
     return cap, g._replace(engaged=True, idle_ticks=0,
                            engagements=g.engagements + (not g.engaged),
                            capped_ticks=g.capped_ticks + 1), event
@@ -252,6 +269,7 @@ def safety_summary(s: SafetyState, lim: SafetyLimits) -> dict:
                     "vx_gap_window_max_mps": m.gap_max_mps if lim.monitor else None,
                     "vx_gap_ratio_max": m.gap_ratio_max if lim.monitor else None},
         "speed_guard": {"active": lim.guard, "limit_mps": lim.guard_limit_mps,
+                        "hold_mps": lim.guard_hold_mps,
                         "bound_mps": lim.bound_mps, "engagements": g.engagements,
                         "capped_ticks": g.capped_ticks,
                         "reading_mean_max_mps": g.reading_mean_max_mps},
