@@ -121,11 +121,15 @@ def test_guard_caps_the_demand_near_its_limit_and_releases():
     lim = limits()
     assert lim.guard_limit_mps == pytest.approx(1.045 * V_REF)
     g = GuardState()
-    assert guard_apply(g, lim, 1.0)[0] == 1.0  # no reading yet: no cap
+    for _ in range(lim.guard_window - 1):  # no cap until the window is full
+        assert guard_apply(g, lim, 1.0)[0] == 1.0
+        g = guard_observe(g, lim, 2 * V_REF)
+    assert guard_apply(g, lim, 1.0)[0] == 1.0 and g.reading_mean_max_mps == 0.0
     for _ in range(lim.guard_window):
         g = guard_observe(g, lim, V_REF)
     a, g2, event = guard_apply(g, lim, 1.0)  # 0.045 V_Ref below: cap 8 × 0.275 = 2.2
-    assert a == 1.0 and event is None and g2 == g
+    assert a == 1.0 and event is None and not g2.engaged
+    assert g2.headroom_min_mps2 == pytest.approx(8 * 0.045 * V_REF - 1.0)
     g = guard_observe(guard_observe(g, lim, math.nan), lim, math.inf)  # not readings
     assert g.readings == (V_REF,) * lim.guard_window
     for _ in range(lim.guard_window):
@@ -187,7 +191,7 @@ def forced_wrong(plant, nmpc, mode: str, noise: int, guard: bool, ticks: int = 6
 @pytest.mark.parametrize("mode, noise, bound", [
     ("srpt-actual", 0, 1.05),  # the actual speed as the reading: measured 1.034
     ("srpt-ekf", 1, 1.05),  # the encoder's noise (σ 0.083 m/s), gain 1: measured 1.033
-    ("srpt-ekf", 2, 1.01),  # gain 1.05, reads high: the car is held near V_Ref (1.002)
+    ("srpt-ekf", 2, 1.05),  # gain 1.05, reads high: held lower (measured 1.016)
 ])
 def test_speed_guard_alone_holds_the_bound_whatever_the_estimate(plant, nmpc, mode, noise,
                                                                  bound):

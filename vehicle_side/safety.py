@@ -170,6 +170,9 @@ class GuardState(NamedTuple):
     engagements: int = 0
     capped_ticks: int = 0
     reading_mean_max_mps: float = 0.0
+    """Largest mean of a full window of readings so far, m/s."""
+    headroom_min_mps2: float = math.inf
+    """Smallest cap − demand so far (negative: the cap bound), m/s²."""
 
 
 class SafetyState(NamedTuple):
@@ -210,14 +213,18 @@ def guard_observe(g: GuardState, lim: SafetyLimits, reading_mps: float) -> Guard
     if not math.isfinite(reading_mps):
         return g
     r = g.readings[1 - lim.guard_window:] + (reading_mps,)
+    if len(r) < lim.guard_window:
+        return g._replace(readings=r)
     mean = sum(r) / len(r)
     return g._replace(readings=r, reading_mean_max_mps=max(g.reading_mean_max_mps, mean))
 
 
 def guard_cap(g: GuardState, lim: SafetyLimits) -> float:
-    """Ceiling on the acceleration demand, m/s² (inf before the first reading or off):
-    gain × (limit − r̄), the limit the hold speed while engaged."""
-    if not lim.guard or not g.readings:
+    """Ceiling on the acceleration demand, m/s² (inf until the window of readings is full,
+    or off): gain × (limit − r̄), the limit the hold speed while engaged. (A mean of fewer
+    readings is noisier: at the start of a lap with the 1.05 gain, the first reading alone
+    reaches 1.068 V_Ref, measured.)"""
+    if not lim.guard or len(g.readings) < lim.guard_window:
         return math.inf
     target = lim.guard_hold_mps if g.engaged else lim.guard_limit_mps
     return lim.guard_gain_1ps * (target - sum(g.readings) / len(g.readings))
@@ -228,6 +235,8 @@ def guard_apply(g: GuardState, lim: SafetyLimits, accel_mps2: float
     """(demand after the cap, the guard's new state, an event when it engages or is
     released)."""
     cap = guard_cap(g, lim)
+    if cap - accel_mps2 < g.headroom_min_mps2:
+        g = g._replace(headroom_min_mps2=cap - accel_mps2)
     if accel_mps2 <= cap:
         if not g.engaged:
             return accel_mps2, g, None
@@ -254,7 +263,7 @@ STANDSTILL_MPS = 0.1
 
 def stopped(g: GuardState) -> bool:
     """The car stands: the guard's mean reading is below :data:`STANDSTILL_MPS`."""
-    return bool(g.readings) and abs(sum(g.readings) / len(g.readings)) < STANDSTILL_MPS
+    return len(g.readings) > 0 and abs(sum(g.readings) / len(g.readings)) < STANDSTILL_MPS
 
 
 def safety_summary(s: SafetyState, lim: SafetyLimits) -> dict:
@@ -272,5 +281,6 @@ def safety_summary(s: SafetyState, lim: SafetyLimits) -> dict:
                         "hold_mps": lim.guard_hold_mps,
                         "bound_mps": lim.bound_mps, "engagements": g.engagements,
                         "capped_ticks": g.capped_ticks,
-                        "reading_mean_max_mps": g.reading_mean_max_mps},
+                        "reading_mean_max_mps": g.reading_mean_max_mps,
+                        "headroom_min_mps2": g.headroom_min_mps2},
     }
