@@ -279,3 +279,23 @@ def test_mu01_without_the_monitor_overspeeds_and_the_guard_limits_it(plant, nmpc
           f"{guard['speed_max_mps'] / V_REF:.4f} with the guard alone")
     assert guard["safety"]["speed_guard"]["engagements"] >= 1
     assert guard["speed_max_mps"] <= 1.05 * V_REF
+
+
+def test_safety_table_from_the_toml_config_reaches_the_stack(plant, nmpc, tmp_path):
+    from common.config import to_toml
+
+    path = tmp_path / "run.toml"
+    path.write_text('mode = "srpt-ekf"\n[vehicle.safety]\nnis_inflation = 20.0\n'
+                    "speed_guard = false\n")
+    cfg = load_config(path)
+    assert load_config(_write(tmp_path / "again.toml", to_toml(cfg))) == cfg  # round trip
+    lim = VehicleStack.from_config(cfg, Track.default(), plant, nmpc).safety
+    assert lim.monitor and not lim.guard
+    assert lim.nis_gate == pytest.approx(20.0 * chi2_quantile(1 - 1e-6, 200) / 50)
+    lad = VehicleStack.from_config(load_config(path, ["mode=lad"]), Track.default(), plant)
+    assert not lad.safety.monitor  # no EKF: no monitor
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
