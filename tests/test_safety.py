@@ -247,7 +247,8 @@ def mu01_run(plant, nmpc, track: Path, out: Path, *sets: str) -> tuple[dict, dic
 
 
 def test_mu01_divergence_is_detected_and_the_car_stops(plant, nmpc, mu01_track, tmp_path):
-    s, tr = mu01_run(plant, nmpc, mu01_track, tmp_path)
+    # (no off-course end: the lane keeper cannot hold a corner on μ = 0.1 at V_Ref)
+    s, tr = mu01_run(plant, nmpc, mu01_track, tmp_path, "vehicle.off_course_m=0")
     kinds = [(t, k, text) for t, k, text in s["events"] if k in ("fallback", "safe_stop")]
     (t_fault, _, fault), (t_stop, kind, stop) = kinds[:2]
     assert fault.startswith("estimator fault: ekf_diverged: mean NIS")
@@ -263,6 +264,10 @@ def test_mu01_divergence_is_detected_and_the_car_stops(plant, nmpc, mu01_track, 
     print(f"fault at {t_fault / 1e6:.2f} s, V_x error {err[k]:.3f} m/s then; "
           f"max speed {vmax:.3f} m/s = {vmax / V_REF:.4f} V_Ref")
     assert vmax <= 1.05 * V_REF and s["speed_max_mps"] == pytest.approx(vmax)
+    # stopped for good: the run ends once the car stands, not completed
+    assert s["events"][-1][2].startswith("stopped after an estimator fault")
+    assert not s["completed"] and abs(tr["speed_mps"][-1]) < 0.2
+    assert "resume" not in [k for _, k, _ in s["events"]]
 
 
 @pytest.mark.slow
