@@ -148,6 +148,8 @@ class MonitorState(NamedTuple):
     """Wheel-speed reading minus the updated V_x estimate, the same updates, m/s."""
     reading: tuple[float, ...] = ()
     """The wheel-speed readings of those updates, m/s."""
+    sums: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Running sums of the three windows (updated, not re-summed, at 100 Hz)."""
     fault: str = ""
     """Why the estimate was judged diverged ("" while it is not); latched."""
     fault_t_us: int = -1
@@ -175,6 +177,9 @@ class GuardState(NamedTuple):
     """Smallest cap − demand so far (negative: the cap bound), m/s²."""
 
 
+_new = tuple.__new__  # a NamedTuple from its fields in order, without _replace's cost (100 Hz)
+
+
 class SafetyState(NamedTuple):
     monitor: MonitorState = MonitorState()
     guard: GuardState = GuardState()
@@ -188,23 +193,31 @@ def monitor_update(m: MonitorState, lim: SafetyLimits, t_us: int, nis: float,
     latches; the event kinds are the wire format's, ``common.messages.Event``)."""
     if m.fault or not lim.monitor:
         return m, None
-    n = lim.window
-    w_nis, w_gap = m.nis[1 - n:] + (nis,), m.gap[1 - n:] + (reading_mps - vx_est_mps,)
-    w_read = m.reading[1 - n:] + (reading_mps,)
+    n, gap = lim.window, reading_mps - vx_est_mps
+    if len(m.nis) == n:  # full: the oldest update leaves the window and its sums
+        w_nis, w_gap, w_read = m.nis[1:] + (nis,), m.gap[1:] + (gap,), m.reading[1:] + (
+            reading_mps,)
+        sums = (m.sums[0] + nis - m.nis[0], m.sums[1] + gap - m.gap[0],
+                m.sums[2] + reading_mps - m.reading[0])
+    else:
+        w_nis, w_gap, w_read = m.nis + (nis,), m.gap + (gap,), m.reading + (reading_mps,)
+        sums = (m.sums[0] + nis, m.sums[1] + gap, m.sums[2] + reading_mps)
     if len(w_nis) < n:
-        return m._replace(nis=w_nis, gap=w_gap, reading=w_read), None
-    nis_mean, gap_mean = sum(w_nis) / n, sum(w_gap) / n
-    gap_gate = lim.vx_gap_mps + lim.vx_gap_rel * abs(sum(w_read) / n)
+        return _new(MonitorState, (w_nis, w_gap, w_read, sums, "", -1, m.nis_mean_max,
+                                   m.gap_max_mps, m.gap_ratio_max)), None
+    nis_mean, gap_mean = sums[0] / n, sums[1] / n
+    gap_gate = lim.vx_gap_mps + lim.vx_gap_rel * abs(sums[2] / n)
     fault = ""
-    span = f"{n * lim.tick_s:.2f} s"
     if not nis_mean <= lim.nis_gate:  # (a NaN NIS trips too)
-        fault = f"ekf_diverged: mean NIS {nis_mean:.4g} over {span} > gate {lim.nis_gate:.4g}"
+        fault = (f"ekf_diverged: mean NIS {nis_mean:.4g} over {n * lim.tick_s:.2f} s > gate "
+                 f"{lim.nis_gate:.4g}")
     elif not abs(gap_mean) <= gap_gate:
         fault = (f"ekf_diverged: wheel speed vs estimate {gap_mean:+.2f} m/s (mean over "
-                 f"{span}) > gate {gap_gate:.2f} m/s")
-    new = MonitorState(w_nis, w_gap, w_read, fault, t_us if fault else -1,
-                       max(m.nis_mean_max, nis_mean), max(m.gap_max_mps, abs(gap_mean)),
-                       max(m.gap_ratio_max, abs(gap_mean) / gap_gate))
+                 f"{n * lim.tick_s:.2f} s) > gate {gap_gate:.2f} m/s")
+    new = _new(MonitorState, (w_nis, w_gap, w_read, sums, fault, t_us if fault else -1,
+                              max(m.nis_mean_max, nis_mean),
+                              max(m.gap_max_mps, abs(gap_mean)),
+                              max(m.gap_ratio_max, abs(gap_mean) / gap_gate)))
     return new, (("fallback", f"estimator fault: {fault}") if fault else None)
 
 
@@ -213,10 +226,10 @@ def guard_observe(g: GuardState, lim: SafetyLimits, reading_mps: float) -> Guard
     if not math.isfinite(reading_mps):
         return g
     r = g.readings[1 - lim.guard_window:] + (reading_mps,)
-    if len(r) < lim.guard_window:
-        return g._replace(readings=r)
-    mean = sum(r) / len(r)
-    return g._replace(readings=r, reading_mean_max_mps=max(g.reading_mean_max_mps, mean))
+    top = g.reading_mean_max_mps
+    if len(r) == lim.guard_window:
+        top = max(top, sum(r) / len(r))
+    return _new(GuardState, (r, *g[1:5], top, g.headroom_min_mps2))
 
 
 def guard_cap(g: GuardState, lim: SafetyLimits) -> float:
