@@ -16,6 +16,7 @@ A Python traceback means a bug.
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import os
 import sys
@@ -67,5 +68,27 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
 
 
+def entry() -> None:
+    """The ``srpt`` program: :func:`main`, then the process's exit.
+
+    A process that opened a Zenoh session leaves without the interpreter's teardown: its
+    exit hooks and finalizers run (logs and files are flushed, as at a normal exit), then
+    ``os._exit``. Zenoh's Rust threads may still call into Python while the interpreter
+    finalizes; such a thread is then unwound by ``pthread_exit`` through Rust frames and
+    glibc aborts the whole process ("FATAL: exception not rethrown", exit −6), seen about
+    once in ten proxy exits after the vehicle's loss under load. Sessions are closed
+    explicitly before (the nodes' ``finally``), so nothing is lost."""
+    rc = main()
+    if "zenoh" not in sys.modules:
+        sys.exit(rc)
+    atexit._run_exitfuncs()  # atexit hooks and weakref finalizers, as sys.exit would
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or a broken pipe: nothing more to say
+            pass
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

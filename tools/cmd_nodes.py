@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import faulthandler
 import json
 import os
 import sys
@@ -56,6 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_role(args: argparse.Namespace) -> int:
     """One node until its end; SIGINT/SIGTERM stop it cleanly (exit 130): logs flushed,
     the trajectory written, the node's result so far marked ``"interrupted": true``."""
+    faulthandler.enable()  # a native crash leaves its threads' stacks in the node's stderr
     with StopSignals() as signals:
         launcher = os.environ.get(LAUNCHER_ENV)
         if launcher:  # started by srpt run: stop with it
