@@ -145,13 +145,22 @@ def decide_reference(track: Track, actual_delayed: Pose2, estimated_delayed: Pos
     s_d = min(c.s_m + lookahead, track.length_m)
     x_d, y_d, heading_d, _ = track.pose_at(s_d)
     d = Pose2(float(x_d), float(y_d), float(heading_d))
-    correction = d.relative_to(actual_delayed)  # P_{C′}^D
-    if p.frame == "global":
-        pose = estimated_delayed.compose(correction)  # eq. humanModelPredictedStates
-    else:
-        pose = correction
+    pose = reference_pose(actual_delayed, estimated_delayed, d, p.frame)
     return ReferenceDecision(p.frame, pose, actual_delayed, c, d, lookahead,
                              float(round_trip_s), s_d)
+
+
+def reference_pose(actual_delayed: Pose2, estimated_delayed: Pose2, d: Pose2,
+                   frame: str) -> Pose2:
+    """What is sent for a look-ahead point D (track frame), steps 4-5 of the module
+    docstring: the correction P_{C′}^D composed onto the delayed estimated pose
+    (``frame = "global"``, eq. humanModelPredictedStates) or the correction itself
+    (``"relative"``). Shared by the human model and the operator station
+    (:mod:`operator_side.station`), whose D the person places."""
+    correction = d.relative_to(actual_delayed)  # P_{C′}^D
+    if frame == "global":
+        return estimated_delayed.compose(correction)  # eq. humanModelPredictedStates
+    return correction
 
 
 

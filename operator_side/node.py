@@ -109,11 +109,17 @@ class OperatorNode(Node):
                                   steer_rad=steer, speed_mps=self.v_ref, basis_seq=st.seq,
                                   basis_t_us=st.t_send_us))
 
-    def _send_reference(self, t_us: int, st: VehicleState) -> None:
+    def round_trip_s(self, t_us: int, st: VehicleState) -> float:
+        """τ for a decision at ``t_us`` on state ``st``: the smoothed echo measurement
+        (before the first echo: the state's age); logged for the result."""
         measured = round_trip_from_echo(t_us, st.echo_t_send_us, st.echo_hold_us, math.nan)
         self.rtt = self.rtt_filter.update(self.rtt, measured, t_us)
         tau = RoundTripFilter.value(self.rtt, max(t_us - st.t_send_us, 0) * 1e-6)
         self.rtt_log.append((t_us, tau))
+        return tau
+
+    def _send_reference(self, t_us: int, st: VehicleState) -> None:
+        tau = self.round_trip_s(t_us, st)
         dec = decide_reference(
             self.track, Pose2(st.oracle_x_m, st.oracle_y_m, st.oracle_yaw_rad),
             Pose2(st.est_x_m, st.est_y_m, st.est_yaw_rad), st.est_speed_mps, tau,

@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "tools.cmd_run",
     "tools.cmd_track",
     "tools.cmd_nodes",
+    "tools.cmd_station",
     "tools.cmd_certs",
     "tools.cmd_tune",
     "tools.cmd_bench",

@@ -68,7 +68,8 @@ def run_role(args: argparse.Namespace) -> int:
                 proxy.close()
             print(json.dumps(stats))
         else:
-            make = runner.make_vehicle if args.role == "vehicle" else runner.make_operator
+            make = getattr(args, "make_node", None) or (  # srpt station brings its own
+                runner.make_vehicle if args.role == "vehicle" else runner.make_operator)
             node = make(cfg, transport, run_dir)
             try:
                 run_node(node, cfg.zenoh.startup_timeout_s, stop)

@@ -11,7 +11,10 @@ the run to Rerun alongside (``tools/viz.py``; its cost goes to ``viz_stats.json`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import sys
+import time
 from pathlib import Path
 
 from common import jsonio
@@ -48,6 +51,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mcap", type=Path, default=None, metavar="FILE",
                    help="also record the telemetry and write the run as an MCAP file "
                         "(srpt export)")
+    p.add_argument("--operator", choices=("model", "human"), default="model",
+                   help="model: the look-ahead driver or the human model (default); human: "
+                        "a person drives from the station's web page (srpt station; wall "
+                        "clock)")
+    p.add_argument("--start-in", type=float, default=10.0, metavar="S",
+                   help="--operator human: seconds from launch to the run's start, to open "
+                        "the page (default 10)")
+    from tools.cmd_station import add_station_args
+
+    add_station_args(p)
     p.set_defaults(func=run)
 
 
@@ -56,16 +69,31 @@ def run(args: argparse.Namespace) -> int:
     from common.metrics import format_region_table
     from tools import runner
 
+    station = None
+    if args.operator == "human":
+        from tools.cmd_station import refuse_virtual, station_config
+
+        refuse_virtual(args.clock)
+        args.clock, station = "wall", station_config(args)
+        if station.port == 0:  # the page's address is printed before the station starts
+            station = dataclasses.replace(station, port=runner.free_port())
     cfg = load_config(args.config, args.overrides, mode=args.mode, delay=args.delay,
                       transport=args.transport, clock=args.clock, seed=args.seed,
                       noise_set=args.noise_set,
                       track=args.track, out_dir=args.out_dir)
+    if station is not None:
+        if args.start_in < 0:
+            raise ValueError(f"--start-in must be ≥ 0, got {args.start_in}")
+        cfg = dataclasses.replace(cfg, wall_origin_unix_us=time.time_ns() // 1000
+                                  + int((runner.WALL_START_S + args.start_in) * 1e6))
+        print(f"srpt run: the station's page: {station.url()} (the run starts in "
+              f"{runner.WALL_START_S + args.start_in:.0f} s)", file=sys.stderr, flush=True)
     viz = None
     if args.viewer or args.rrd or args.viz_connect:
         from tools.viz import VizOptions
 
         viz = VizOptions(spawn=args.viewer, save=args.rrd, connect=tuple(args.viz_connect))
-    summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None)
+    summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None, station=station)
     text = jsonio.dumps(summary, indent=2)
     if args.summary:
         args.summary.parent.mkdir(parents=True, exist_ok=True)

@@ -101,7 +101,14 @@ def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, plant=None, nm
     return VehicleNode(cfg, transport, run_dir, track or load_track(cfg), plant, nmpc)
 
 
-def make_operator(cfg: RunConfig, transport, run_dir: Path | None, track: Track | None = None):
+def make_operator(cfg: RunConfig, transport, run_dir: Path | None, track: Track | None = None,
+                  station=None):
+    """The operator node: the model's, or the person's (``station``: a
+    :class:`operator_side.station.config.StationConfig`)."""
+    if station is not None:
+        from operator_side.station.node import StationNode
+
+        return StationNode(cfg, transport, run_dir, track or load_track(cfg), station)
     from operator_side.node import OperatorNode
 
     return OperatorNode(cfg, transport, run_dir, track or load_track(cfg))
@@ -114,7 +121,7 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None,
-                  telemetry_log: bool = False) -> dict:
+                  telemetry_log: bool = False, station=None) -> dict:
     """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too;
     ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`).
 
@@ -134,7 +141,7 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
         bridge = start_bridge(viz, cfg.run_id, track, bus.transport())
     proxy = make_proxy(cfg, bus.transport(), run_dir)
     vehicle = make_vehicle(cfg, bus.transport(), run_dir, plant, nmpc, track)
-    operator = make_operator(cfg, bus.transport(), run_dir, track)
+    operator = make_operator(cfg, bus.transport(), run_dir, track, station)
     proxy.start()
     results: dict = {}
     try:
@@ -183,7 +190,7 @@ def node_command(role: str, run_dir: Path) -> list[str]:
 
 
 def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
-                  viz=None, telemetry_log: bool = False) -> None:
+                  viz=None, telemetry_log: bool = False, station=None) -> None:
     """The three nodes as separate processes talking over Zenoh on loopback.
 
     The three start at once, none waits for another to be built: each opens its session
@@ -193,7 +200,8 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
 
     ``viz``: also an ``srpt viz`` process (a Zenoh client of the proxy), started before the
     vehicle and the operator so that it sees their first samples; ``telemetry_log``: a
-    telemetry recorder in this process, a Zenoh client of the proxy too.
+    telemetry recorder in this process, a Zenoh client of the proxy too. ``station``:
+    the operator is ``srpt station`` with these settings (``station.toml`` in the folder).
     """
     timeout_s = timeout_s or 600.0
     procs: dict[str, subprocess.Popen] = {}
@@ -201,8 +209,13 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     viz_proc = recorder = rec_transport = None
     try:
         for role in ("netem", "vehicle", "operator"):
+            cmd = node_command(role, run_dir)
+            if role == "operator" and station is not None:
+                station.write(run_dir / "station.toml")
+                cmd = [*node_command("station", run_dir), "--station-config",
+                       str(run_dir / "station.toml")]
             with open(run_dir / f"{role}.stderr", "w") as err:
-                procs[role] = subprocess.Popen(node_command(role, run_dir), stdout=err,
+                procs[role] = subprocess.Popen(cmd, stdout=err,
                                                stderr=subprocess.STDOUT, env=env)
             if role == "netem" and telemetry_log:
                 from tools.viz_process import connectable, open_viewer_transport
@@ -309,7 +322,8 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
     return summary
 
 
-def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = False) -> dict:
+def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = False,
+        station=None) -> dict:
     """Prepare, execute and summarise one run; returns the summary.
 
     ``plant``, ``nmpc``: objects to reuse in-process (a sweep worker keeps one of each);
@@ -318,13 +332,15 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     ``viz`` (:class:`tools.viz.VizOptions`): log the run to Rerun alongside (a bridge
     thread in-process, an ``srpt viz`` process over Zenoh); its cost goes to
     ``viz_stats.json`` in the run folder. ``telemetry_log``: record the telemetry side
-    channel to ``telemetry.log`` in the run folder (``srpt run --mcap``).
+    channel to ``telemetry.log`` in the run folder (``srpt run --mcap``). ``station``
+    (:class:`operator_side.station.config.StationConfig`): a person drives, from the
+    station's web page (wall clock).
     """
     cfg, run_dir = prepare_run(cfg)
     t0 = time.perf_counter()
     results = None
     if cfg.transport == "inprocess":
-        results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log)
+        results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log, station)
     else:
-        run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log)
+        run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log, station=station)
     return summarize(cfg, run_dir, time.perf_counter() - t0, results)

@@ -1,0 +1,71 @@
+// A scripted driver for the station page (?autopilot=1): key presses from a simple law over
+// what the page shows, dispatched as keyboard events like a person's. It holds the throttle
+// (the dead-man pedal) and steers with the arrow keys towards a target steering axis:
+//  - lad: the look-ahead driver's law on the delayed car drawn: the point k2·V ahead along
+//    its heading, its offset ΔY from the centre line, δ = −k1·ΔY, axis = −δ / δ_max;
+//  - SRPT: D onto the centre line: D's offset ΔY_D moves the axis by ΔY_D over D's lateral
+//    reach per unit of axis (½·L²·κ_max), counted from the axis that placed the D shown.
+// ?autopilot=1&band=0.03 sets the dead band on the axis. window.srpt.autopilot: its state.
+"use strict";
+(() => {
+  const S = window.srpt;
+  const params = new URLSearchParams(location.search);
+  const band = parseFloat(params.get("band") || "0.03");
+  const A = (S.autopilot = { steps: 0, target: 0, dy: 0, held: new Set() });
+  const send = (code, down) =>
+    dispatchEvent(new KeyboardEvent(down ? "keydown" : "keyup", { code, key: code, bubbles: true }));
+  function hold(code, on) {
+    if (on && !A.held.has(code)) { A.held.add(code); send(code, true); }
+    else if (!on && A.held.has(code)) { A.held.delete(code); send(code, false); }
+  }
+  let pts = null, hint = 0;
+  function centre() { // the centre line drawn, one polyline
+    if (!pts) pts = [].concat(...S.hello.track.regions.map((r) => r.points));
+    return pts;
+  }
+  function offset(x, y) { // signed distance from the centre line, + left; local search
+    const p = centre();
+    let best = Infinity, bi = hint;
+    const lo = Math.max(0, hint - 60), hi = Math.min(p.length - 2, hint + 120);
+    const scan = (a, b) => {
+      for (let i = a; i <= b; i++) {
+        const d = (p[i][0] - x) ** 2 + (p[i][1] - y) ** 2;
+        if (d < best) { best = d; bi = i; }
+      }
+    };
+    scan(lo, hi);
+    if (best > 25) { best = Infinity; scan(0, p.length - 2); } // lost: search it all
+    hint = bi;
+    const i = Math.min(bi, p.length - 2);
+    const [ax, ay] = p[i], [bx, by] = p[i + 1];
+    const tx = bx - ax, ty = by - ay, n = Math.hypot(tx, ty) || 1;
+    return (tx * (y - ay) - ty * (x - ax)) / n;
+  }
+  function step() {
+    const v = S.view, h = S.hello;
+    if (!h || !v || !v.car) { hold("ArrowUp", false); return; }
+    A.steps += 1;
+    hold("ArrowUp", true);
+    const law = h.law;
+    let target;
+    if (h.mode === "lad") {
+      const L = law.k2_s * Math.max(v.car.speed, 0);
+      A.dy = offset(v.car.x + L * Math.cos(v.car.yaw), v.car.y + L * Math.sin(v.car.yaw));
+      const steer = Math.max(-law.steer_max_rad, Math.min(law.steer_max_rad, -law.k1_radpm * A.dy));
+      target = -steer / law.steer_max_rad;
+    } else {
+      if (!v.d || !v.path) return;
+      const [px, py] = v.path[0];
+      const L = Math.hypot(v.d.x - px, v.d.y - py);
+      const reach = Math.max(0.5 * L * L * law.curvature_max_1pm, 0.5);
+      A.dy = offset(v.d.x, v.d.y);
+      const used = S.sentSteer.has(v.d_input_seq) ? S.sentSteer.get(v.d_input_seq) : S.kbSteer;
+      target = used + A.dy / reach;
+    }
+    A.target = Math.max(-1, Math.min(1, target));
+    const a = S.kbSteer;
+    hold("ArrowRight", A.target > a + band);
+    hold("ArrowLeft", A.target < a - band);
+  }
+  setInterval(step, 16);
+})();
