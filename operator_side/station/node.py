@@ -245,7 +245,8 @@ class StationNode(OperatorNode):
         st: VehicleState = d.msg
         view.update({
             "car": {"x": st.oracle_x_m, "y": st.oracle_y_m, "yaw": st.oracle_yaw_rad,
-                    "speed": st.oracle_speed_mps},
+                    "speed": st.oracle_speed_mps,  # and its direction of motion ψ + β
+                    "course": st.oracle_yaw_rad + st.est_beta_rad},
             "safe_stop": st.safe_stop, "state_t_s": st.t_send_us * 1e-6,
             "state_age_s": max(t_us - st.t_send_us, 0) * 1e-6,
             "tau_s": (self.rtt_log[-1][1] if self.rtt_log else

@@ -2,7 +2,7 @@
 // what the page shows, dispatched as keyboard events like a person's. It holds the throttle
 // (the dead-man pedal) and steers with the arrow keys towards a target steering axis:
 //  - lad: the look-ahead driver's law on the delayed car drawn: the point k2·V ahead along
-//    its heading, its offset ΔY from the centre line, δ = −k1·ΔY, axis = −δ / δ_max;
+//    its direction of motion (the orange arrow), its offset ΔY from the centre line, δ = −k1·ΔY, axis = −δ / δ_max;
 //  - SRPT: D onto the centre line: D's offset ΔY_D moves the axis by ΔY_D over D's lateral
 //    reach per unit of axis (½·L²·κ_max), counted from the axis that placed the D shown.
 // ?autopilot=1&band=0.03 sets the dead band on the axis. window.srpt.autopilot: its state.
@@ -20,7 +20,15 @@
   }
   let pts = null, hint = 0;
   function centre() { // the centre line drawn, one polyline
-    if (!pts) pts = [].concat(...S.hello.track.regions.map((r) => r.points));
+    if (!pts) { // the regions' polylines share their end points: keep one of each
+      pts = [];
+      for (const r of S.hello.track.regions) {
+        for (const q of r.points) {
+          const last = pts[pts.length - 1];
+          if (!last || last[0] !== q[0] || last[1] !== q[1]) pts.push(q);
+        }
+      }
+    }
     return pts;
   }
   function offset(x, y) { // signed distance from the centre line, + left; local search
@@ -43,14 +51,16 @@
   }
   function step() {
     const v = S.view, h = S.hello;
-    if (!h || !v || !v.car) { hold("ArrowUp", false); return; }
+    if (!h) return;
+    hold("ArrowUp", true); // on the pedal before the start, as a person would be
+    if (!v || !v.car) return;
     A.steps += 1;
-    hold("ArrowUp", true);
     const law = h.law;
     let target;
     if (h.mode === "lad") {
       const L = law.k2_s * Math.max(v.car.speed, 0);
-      A.dy = offset(v.car.x + L * Math.cos(v.car.yaw), v.car.y + L * Math.sin(v.car.yaw));
+      const c = v.car.course; // the direction of motion drawn (the orange arrow)
+      A.dy = offset(v.car.x + L * Math.cos(c), v.car.y + L * Math.sin(c));
       const steer = Math.max(-law.steer_max_rad, Math.min(law.steer_max_rad, -law.k1_radpm * A.dy));
       target = -steer / law.steer_max_rad;
     } else {

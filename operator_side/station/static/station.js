@@ -204,6 +204,8 @@
       arrow(v.d.x, v.d.y, 1.6 * Math.cos(v.d.yaw), 1.6 * Math.sin(v.d.yaw), "#ffd600");
     }
     carShape(v.car, v.safe_stop ? "#ff3b30" : "#e8eef7", "#10151c"); // as last received
+    const c = v.car.course, len = 0.9 * Math.max(v.car.speed, 0); // where it is going: 0.9 s
+    arrow(v.car.x, v.car.y, len * Math.cos(c), len * Math.sin(c), "#ff9f0a");
   }
 
   function bar(x, y, w, value, lo, colour) { // value in [lo, 1]
