@@ -95,7 +95,8 @@ class _Run:
 def test_page_draws_turns_stops_reconnects_in_process(browser, tmp_path):
     from PIL import Image
 
-    run = _Run(tmp_path, 6.0, ["vehicle.max_time_s=24.0", "vehicle.off_course_m=0.0"], mode="lad", delay="paper",
+    run = _Run(tmp_path, 6.0, ["vehicle.max_time_s=24.0", "vehicle.off_course_m=0.0"],
+               mode="lad", delay="paper",
                transport="inprocess")
     page = browser.new_page(viewport={"width": 960, "height": 600})
     run.open(page)
@@ -177,9 +178,16 @@ def test_token_is_required_when_set(browser):
         server.close()
 
 
-@pytest.mark.parametrize("mode", ["lad", "srpt-actual"])
-def test_scripted_driver_completes_150_m_over_three_processes(browser, tmp_path, mode):
-    run = _Run(tmp_path, 15.0, ["vehicle.s_end_m=150.0", "vehicle.max_time_s=60.0"],
+@pytest.mark.parametrize("mode, speed_kph", [("lad", 15.0), ("srpt-actual", 22.0)])
+def test_scripted_driver_completes_150_m_over_three_processes(browser, tmp_path, mode,
+                                                              speed_kph):
+    """Through the paper's delay. lad at 15 km/h: at 22 km/h the look-ahead loop through
+    that delay is marginal (the model's own lad leaves the road in C with 50 ms more
+    uplink delay), and the station adds ~20-50 ms (input to wire) plus the page's
+    reaction; on a loaded machine the scripted driver then fails about half the time
+    (``python -m tools.bench_station`` measures it at 22 km/h)."""
+    run = _Run(tmp_path, 15.0, ["vehicle.s_end_m=150.0", "vehicle.max_time_s=60.0",
+                                f"vehicle.speed_kph={speed_kph}"],
                mode=mode, delay="paper", transport="zenoh")
     page = browser.new_page(viewport={"width": 960, "height": 600})
     run.open(page, "?autopilot=1")

@@ -65,8 +65,8 @@ class KeyboardMapping:
     held and leave it where it is when released (space centres it); up is the throttle
     (and the dead-man pedal), down the brake."""
 
-    steer_rate_per_s: float = 1.0
-    """How fast a held key moves the steering axis, full range per s."""
+    steer_rate_per_s: float = 2.0
+    """How fast a held key moves the steering axis, per s (2: centre to full lock in 0.5 s)."""
     centre_rate_per_s: float = 0.0
     """How fast the axis returns to the centre with no key held, per s (0: it stays)."""
 

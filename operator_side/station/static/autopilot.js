@@ -1,16 +1,22 @@
 // A scripted driver for the station page (?autopilot=1): key presses from a simple law over
 // what the page shows, dispatched as keyboard events like a person's. It holds the throttle
 // (the dead-man pedal) and steers with the arrow keys towards a target steering axis:
-//  - lad: the look-ahead driver's law on the delayed car drawn: the point k2·V ahead along
-//    its direction of motion (the orange arrow), its offset ΔY from the centre line, δ = −k1·ΔY, axis = −δ / δ_max;
+//  - lad: the look-ahead driver's law on the delayed car drawn, adapted to the delay as a
+//    person would: the point (k2 + lead·τ)·V ahead along its direction of motion (the orange
+//    arrow; τ the round trip on the HUD), its offset ΔY from the centre line,
+//    δ = −gain·k1·ΔY, axis = −δ / δ_max (lead = 1.5, gain = 0.6: with the model's law,
+//    lead = 0 and gain = 1, the station's extra ~50 ms put the car off the road in C);
 //  - SRPT: D onto the centre line: D's offset ΔY_D moves the axis by ΔY_D over D's lateral
 //    reach per unit of axis (½·L²·κ_max), counted from the axis that placed the D shown.
-// ?autopilot=1&band=0.03 sets the dead band on the axis. window.srpt.autopilot: its state.
+// ?autopilot=1&band=0.03&lead=1.5&gain=0.6: the dead band on the axis, the lad law's lead
+// and gain. window.srpt.autopilot: its state.
 "use strict";
 (() => {
   const S = window.srpt;
   const params = new URLSearchParams(location.search);
   const band = parseFloat(params.get("band") || "0.03");
+  const lead = parseFloat(params.get("lead") || "1.5");
+  const gain = parseFloat(params.get("gain") || "0.6");
   const A = (S.autopilot = { steps: 0, target: 0, dy: 0, held: new Set() });
   const send = (code, down) =>
     dispatchEvent(new KeyboardEvent(down ? "keydown" : "keyup", { code, key: code, bubbles: true }));
@@ -58,10 +64,11 @@
     const law = h.law;
     let target;
     if (h.mode === "lad") {
-      const L = law.k2_s * Math.max(v.car.speed, 0);
+      // looking further ahead by the round trip shown: the delay's lead
+      const L = (law.k2_s + lead * v.tau_s) * Math.max(v.car.speed, 0);
       const c = v.car.course; // the direction of motion drawn (the orange arrow)
       A.dy = offset(v.car.x + L * Math.cos(c), v.car.y + L * Math.sin(c));
-      const steer = Math.max(-law.steer_max_rad, Math.min(law.steer_max_rad, -law.k1_radpm * A.dy));
+      const steer = Math.max(-law.steer_max_rad, Math.min(law.steer_max_rad, -gain * law.k1_radpm * A.dy));
       target = -steer / law.steer_max_rad;
     } else {
       if (!v.d || !v.path) return;
