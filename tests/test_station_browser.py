@@ -141,6 +141,16 @@ def test_page_draws_turns_stops_reconnects_in_process(browser, tmp_path):
     page.evaluate("srpt.ws.close()")
     _wait(page, f"srpt.reconnects > {n} && srpt.connected && srpt.hello", 5, "reconnected")
     _wait(page, "srpt.view.engaged", 3, "driving after the blip")
+    # a gamepad (the standard mapping: left stick, right trigger) instead of the keyboard
+    page.keyboard.up("ArrowUp")
+    page.evaluate("""navigator.getGamepads = () => [{connected: true, id: 'test pad',
+        axes: [-0.3, 0, 0, 0], buttons: Array.from({length: 17}, (_, i) =>
+        ({pressed: i === 7, value: i === 7 ? 1 : 0}))}]""")
+    _wait(page, "srpt.input.source === 'gamepad' && srpt.view.engaged", 3, "gamepad drives")
+    _wait(page, "Math.abs(srpt.view.steer_cmd_rad - 0.3 * 35 * Math.PI / 180) < 1e-9", 3,
+          "the stick's -0.3 (left) is a steer of 0.3 × 35° left")
+    page.keyboard.down("ArrowUp")
+    page.evaluate("navigator.getGamepads = () => []")
     assert page.evaluate("srpt.view.t_s") < 22.0, "the run is too near its end for the test"
     page.keyboard.up("ArrowUp")
     summary = run.join(60)

@@ -82,11 +82,10 @@ def run(args: argparse.Namespace) -> int:
     refuse_virtual(args.clock or raw.get("clock"))
     station = station_config(args)
 
-    def make(cfg, transport, run_dir):
-        from operator_side.station.node import StationNode
-        from tools.runner import load_track
+    def make(cfg, transport, run_dir, *node_args):
+        from tools.runner import make_operator
 
-        node = StationNode(cfg, transport, run_dir, load_track(cfg), station)
+        node = make_operator(cfg, transport, run_dir, *node_args, station=station)
         print(f"srpt station: open {node.url}", file=sys.stderr, flush=True)
         if run_dir is not None:
             (run_dir / "station_url.txt").touch(mode=0o600)

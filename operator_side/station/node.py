@@ -97,12 +97,12 @@ class StationNode(OperatorNode):
     """The operator node with a person at a web page deciding (module docstring)."""
 
     def __init__(self, cfg: RunConfig, transport: Transport, out_dir: Path | None,
-                 track: Track, station: StationConfig):
+                 track: Track, station: StationConfig, **node_kwargs):
         if cfg.clock != "wall":
             raise ValueError("the operator station runs on the wall clock (a person drives "
                              f"in real time); the run's clock is {cfg.clock!r}: use "
                              "--clock wall (clock = \"wall\" in the run's config)")
-        super().__init__(cfg, transport, out_dir, track)
+        super().__init__(cfg, transport, out_dir, track, **node_kwargs)
         self.station = station.resolved()
         if self.station.exposed and not self.station.token:
             raise ValueError("an exposed station needs an access token")

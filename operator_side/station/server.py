@@ -66,6 +66,10 @@ class StationServer:
         self._thread.start()
         if not self._ready.wait(timeout_s):
             raise TimeoutError(f"station web server did not start in {timeout_s:g} s")
+        if isinstance(self._error, OSError):  # the port is taken, the address not ours
+            raise ValueError(f"station: cannot serve on {self.host}:{self.port}: "
+                             f"{self._error.strerror or self._error} (--port 0 takes a free "
+                             "port)") from self._error
         if self._error is not None:
             raise self._error
 

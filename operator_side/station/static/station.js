@@ -244,7 +244,8 @@
     lines.push(`input: ${i.source}${S.gamepadId ? " (" + S.gamepadId.slice(0, 24) + ")" : ""}`);
     lines.push(""); // bars go here
     lines.push(v && v.engaged ? "DRIVING (hold ↑/W)" : "dead-man: hold ↑ / W (or throttle) to drive");
-    const pad = 10, lh = f * 1.35, boxW = f * 34;
+    const pad = 10, lh = f * 1.35;
+    const boxW = Math.max(f * 34, ...lines.map((t) => ctx.measureText(t).width + 2 * pad));
     ctx.fillStyle = "rgba(10,14,20,0.72)";
     ctx.fillRect(pad, pad, boxW, lines.length * lh + pad);
     ctx.fillStyle = "#e8eef7";
