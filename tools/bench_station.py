@@ -2,7 +2,8 @@
 
 Runs the station over three processes on the wall clock (Zenoh on loopback, the paper's
 delay by default) with the page in headless Chromium driven by the scripted driver
-(``?autopilot=1``: keyboard events from a law over what the page shows), once per mode,
+(``?autopilot=1``: keyboard events from a law over what the page shows; ``--query``
+for its reaction time and rate), once per mode,
 and prints per run:
 
 * the lap: completed, max |ΔY| and RMS ΔY (and, for comparison, the model operator's on
@@ -58,7 +59,8 @@ def drive(mode: str, args, shot: Path | None) -> dict:
         end = time.monotonic() + 60
         while True:
             try:
-                page.goto(station.url() + "?autopilot=1")
+                page.goto(station.url() + "?autopilot=1" + (f"&{args.query}" if args.query
+                                                             else ""))
                 break
             except Exception:
                 if time.monotonic() > end or not worker.is_alive():
@@ -98,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=720)
     ap.add_argument("--screenshot", type=Path, default=None, metavar="FILE")
     ap.add_argument("--shot-at", type=float, default=14.0, metavar="S")
+    ap.add_argument("--query", default="", help="more URL parameters of the scripted "
+                    "driver, e.g. reaction=0.2&rate=10 (operator_side/station/static/"
+                    "autopilot.js)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args(argv)
     rows = []

@@ -9,7 +9,9 @@
 //  - SRPT: D onto the centre line: D's offset ΔY_D moves the axis by ΔY_D over D's lateral
 //    reach per unit of axis (½·L²·κ_max), counted from the axis that placed the D shown.
 // ?autopilot=1&band=0.03&lead=1.5&gain=0.6: the dead band on the axis, the lad law's lead
-// and gain. window.srpt.autopilot: its state.
+// and gain; &reaction=0.2&rate=10: a person's reaction time (the law sees the page as it
+// was that many seconds ago) and how often they correct, Hz (default: none, 60 Hz).
+// window.srpt.autopilot: its state.
 "use strict";
 (() => {
   const S = window.srpt;
@@ -17,7 +19,11 @@
   const band = parseFloat(params.get("band") || "0.03");
   const lead = parseFloat(params.get("lead") || "1.5");
   const gain = parseFloat(params.get("gain") || "0.6");
+  const reactionMs = 1e3 * parseFloat(params.get("reaction") || "0");
+  const periodMs = 1e3 / parseFloat(params.get("rate") || "60");
   const A = (S.autopilot = { steps: 0, target: 0, dy: 0, held: new Set() });
+  const seen = []; // [time, view, axis then] as shown, for the reaction time
+  let lastView = null, nextMs = 0;
   const send = (code, down) =>
     dispatchEvent(new KeyboardEvent(down ? "keydown" : "keyup", { code, key: code, bubbles: true }));
   function hold(code, on) {
@@ -56,10 +62,19 @@
     return (tx * (y - ay) - ty * (x - ax)) / n;
   }
   function step() {
-    const v = S.view, h = S.hello;
+    const h = S.hello, now = performance.now();
     if (!h) return;
     hold("ArrowUp", true); // on the pedal before the start, as a person would be
+    if (S.view !== lastView) { lastView = S.view; seen.push([now, S.view]); }
+    while (seen.length > 1 && seen[1][0] <= now - reactionMs) seen.shift();
+    const v = seen.length && seen[0][0] <= now - reactionMs ? seen[0][1] : null;
     if (!v || !v.car) return;
+    if (now >= nextMs) { nextMs = now + periodMs; decide(v, h); }
+    const a = S.kbSteer; // between decisions: keys held until the axis is at the target
+    hold("ArrowRight", A.target > a + band);
+    hold("ArrowLeft", A.target < a - band);
+  }
+  function decide(v, h) {
     A.steps += 1;
     const law = h.law;
     let target;
@@ -80,9 +95,6 @@
       target = used + A.dy / reach;
     }
     A.target = Math.max(-1, Math.min(1, target));
-    const a = S.kbSteer;
-    hold("ArrowRight", A.target > a + band);
-    hold("ArrowLeft", A.target < a - band);
   }
   setInterval(step, 16);
 })();
