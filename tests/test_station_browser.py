@@ -152,6 +152,7 @@ def test_page_draws_turns_stops_reconnects_in_process(browser, tmp_path):
     page.keyboard.down("ArrowUp")
     page.evaluate("navigator.getGamepads = () => []")
     assert page.evaluate("srpt.view.t_s") < 22.0, "the run is too near its end for the test"
+    assert page.evaluate("srpt.drawError") is None
     page.keyboard.up("ArrowUp")
     summary = run.join(60)
     page.close()
@@ -196,15 +197,32 @@ def test_scripted_driver_completes_150_m_over_three_processes(browser, tmp_path,
     uplink delay), and the station adds ~20-50 ms (input to wire) plus the page's
     reaction; on a loaded machine the scripted driver then fails about half the time
     (``python -m tools.bench_station`` measures it at 22 km/h)."""
-    run = _Run(tmp_path, 15.0, ["vehicle.s_end_m=150.0", "vehicle.max_time_s=60.0",
-                                f"vehicle.speed_kph={speed_kph}"],
-               mode=mode, delay="paper", transport="zenoh")
+    from tools.cli import main
+
+    port, out = runner.free_port(), tmp_path / "summary.json"
+    argv = ["run", "--operator", "human", "--mode", mode, "--delay", "paper",
+            "--port", str(port), "--start-in", "12", "--out-dir", str(tmp_path),
+            "--summary", str(out), "--set", "vehicle.s_end_m=150.0",
+            "--set", "vehicle.max_time_s=60.0", "--set", f"vehicle.speed_kph={speed_kph}"]
+    rc: list[int] = []
+    cli = threading.Thread(target=lambda: rc.append(main(argv)), daemon=True)
+    cli.start()  # srpt run --operator human: proxy, vehicle and station processes
     page = browser.new_page(viewport={"width": 960, "height": 600})
-    run.open(page, "?autopilot=1")
-    summary = run.join(120)
+    end = time.monotonic() + 60
+    while True:
+        try:
+            page.goto(f"http://127.0.0.1:{port}/?autopilot=1")
+            break
+        except Exception:
+            if time.monotonic() > end or not cli.is_alive():
+                raise
+            time.sleep(0.2)
+    cli.join(120)
+    assert not cli.is_alive(), "srpt run did not end"
     steps = page.evaluate("srpt.autopilot.steps")
     page.close()
-    assert summary["completed"], summary
+    summary = json.loads(out.read_text())
+    assert rc == [0] and summary["completed"], summary
     assert summary["mode"] == mode and summary["clock"] == "wall"
     print(f"{mode}: 150 m, max|dY| {summary['dy_max_m']:.2f} m, safe stops "
           f"{summary['safe_stops']}, scripted-driver steps {steps}")
@@ -212,6 +230,4 @@ def test_scripted_driver_completes_150_m_over_three_processes(browser, tmp_path,
     station = json.loads((run_dir / "operator_result.json").read_text())["station"]
     assert station["inputs"] > 200
     assert (run_dir / "station_inputs.csv").exists()
-    from tools.cli import main
-
     assert main(["report", str(run_dir)]) == 0

@@ -111,7 +111,8 @@ class StationNode(OperatorNode):
         self._input: PilotInput | None = None
         self._last_usable_s = -math.inf
         self._was_engaged = False
-        self.inputs = self.bad_inputs = self.deadman_stops = 0
+        self.inputs = self.bad_inputs = self.deadman_stops = self._bad_reported = 0
+        self._bad_reason = ""
         self._fps: list[float] = []
         self._latency_ms: list[float] = []
         self._last_key_sent_ms = 0.0
@@ -149,12 +150,10 @@ class StationNode(OperatorNode):
     def _on_input(self, obj: dict, t_rx_s: float) -> None:
         try:
             inp = parse_input(obj)
-        except ValueError as exc:
+        except ValueError as exc:  # counted here, reported by the node's thread (tick)
             with self._in_lock:
                 self.bad_inputs += 1
-                n = self.bad_inputs
-            if n <= 10:
-                self.event("info", f"station: bad input from the page: {exc}")
+                self._bad_reason = str(exc)
             return
         with self._in_lock:
             self._input = inp
@@ -194,6 +193,7 @@ class StationNode(OperatorNode):
 
     # -- decisions (node thread) -----------------------------------------------------------
     def _send_steer(self, t_us: int, st: VehicleState) -> None:
+        self.round_trip_s(t_us, st)  # for the HUD (the model's lad needs none)
         inp, on = self._engaged_input()
         if not on:
             return
@@ -230,6 +230,11 @@ class StationNode(OperatorNode):
 
     def tick(self, t_us: int, delivered) -> None:
         super().tick(t_us, delivered)
+        with self._in_lock:
+            bad, reason = self.bad_inputs, self._bad_reason
+        if bad > self._bad_reported and self._bad_reported < 10:
+            self.event("info", f"station: {bad} bad input(s) from the page, the last: {reason}")
+        self._bad_reported = bad
         self.server.publish(self._view(t_us))
 
     def _view(self, t_us: int) -> dict:

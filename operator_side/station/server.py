@@ -185,9 +185,9 @@ class StationServer:
         client = _Client(ws)
         self._clients.append(client)
         self.connections += 1
+        await ws.send_str(json.dumps({"type": "hello", **self.hello()}))  # before any view
         sender = asyncio.ensure_future(self._send_views(client))
         try:
-            await ws.send_str(json.dumps({"type": "hello", **self.hello()}))
             async for msg in ws:
                 if msg.type != WSMsgType.TEXT:
                     continue

@@ -230,7 +230,7 @@
     const lines = [];
     const kmh = (mps) => (mps * 3.6).toFixed(1);
     lines.push(`srpt station · ${h ? h.mode : "…"} · ${h ? h.run_id : ""}`);
-    if (v && v.car) {
+    if (v && v.car && h) {
       lines.push(`t ${v.t_s.toFixed(1)} s   speed ${kmh(v.car.speed)} / ${kmh(h.v_ref_mps)} km/h`);
       lines.push(`round trip τ ${(1e3 * v.tau_s).toFixed(0)} ms   state age ${(1e3 * v.state_age_s).toFixed(0)} ms`);
     } else if (h && h.origin_unix_ms > Date.now()) {
@@ -263,6 +263,7 @@
 
   let fpsT0 = 0, fpsN = 0;
   function frame(tMs) {
+    requestAnimationFrame(frame); // first: a drawing error must not stop the input
     const dtS = S.lastFrameMs ? clamp((tMs - S.lastFrameMs) / 1e3, 0, 0.1) : 0;
     S.lastFrameMs = tMs;
     fpsN += 1;
@@ -274,9 +275,12 @@
     const W = canvas.width, H = canvas.height;
     ctx.setTransform(1, 0, 0, 1, 0, 0);
     ctx.fillStyle = "#1d2b1d"; ctx.fillRect(0, 0, W, H);
-    if (S.hello) drawWorld(W, H);
-    drawHud(W, H);
-    requestAnimationFrame(frame);
+    try {
+      if (S.hello) drawWorld(W, H);
+      drawHud(W, H);
+    } catch (err) {
+      S.drawError = String(err);
+    }
   }
   requestAnimationFrame(frame);
 
