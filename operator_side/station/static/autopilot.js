@@ -9,7 +9,8 @@
 //  - SRPT: D onto the centre line: D's offset ΔY_D moves the axis by ΔY_D over D's lateral
 //    reach per unit of axis (½·L²·κ_max), counted from the axis that placed the D shown.
 // ?autopilot=1&band=0.03&lead=1.5&gain=0.6: the dead band on the axis, the lad law's lead
-// and gain; &reaction=0.2&rate=10: a person's reaction time (the law sees the page as it
+// and gain, &dgain=1 the share of D's offset an SRPT correction removes; &reaction=0.2&rate=10:
+// a person's reaction time (the law sees the page as it
 // was that many seconds ago) and how often they correct, Hz (default: none, 60 Hz).
 // window.srpt.autopilot: its state.
 "use strict";
@@ -19,6 +20,7 @@
   const band = parseFloat(params.get("band") || "0.03");
   const lead = parseFloat(params.get("lead") || "1.5");
   const gain = parseFloat(params.get("gain") || "0.6");
+  const dgain = parseFloat(params.get("dgain") || "1");
   const reactionMs = 1e3 * parseFloat(params.get("reaction") || "0");
   const periodMs = 1e3 / parseFloat(params.get("rate") || "60");
   const A = (S.autopilot = { steps: 0, target: 0, dy: 0, held: new Set() });
@@ -92,7 +94,7 @@
       const reach = Math.max(0.5 * L * L * law.curvature_max_1pm, 0.5);
       A.dy = offset(v.d.x, v.d.y);
       const used = S.sentSteer.has(v.d_input_seq) ? S.sentSteer.get(v.d_input_seq) : S.kbSteer;
-      target = used + A.dy / reach;
+      target = used + dgain * A.dy / reach;
     }
     A.target = Math.max(-1, Math.min(1, target));
   }
