@@ -202,7 +202,7 @@ def test_scripted_driver_completes_150_m_over_three_processes(browser, tmp_path,
     port, out = runner.free_port(), tmp_path / "summary.json"
     argv = ["run", "--operator", "human", "--mode", mode, "--delay", "paper",
             "--port", str(port), "--start-in", "12", "--out-dir", str(tmp_path),
-            "--summary", str(out), "--set", "vehicle.s_end_m=150.0",
+            "--summary", str(out), "--json", "--set", "vehicle.s_end_m=150.0",
             "--set", "vehicle.max_time_s=60.0", "--set", f"vehicle.speed_kph={speed_kph}"]
     rc: list[int] = []
     cli = threading.Thread(target=lambda: rc.append(main(argv)), daemon=True)
