@@ -181,3 +181,19 @@ def test_hello_geometry_is_json_and_has_the_courses_features():
     assert len(g["cones"]) == 7 and g["edges"] is None  # the paper's course has no width
     assert len(g["wind"]) > 5 and all(len(w) == 4 for w in g["wind"])
     assert g["regions"][6]["mu"] == 0.33
+
+
+def test_hello_geometry_has_road_edges_where_the_track_has_a_width():
+    from importlib import resources
+
+    from common.track_csv import load_csv_track
+    from operator_side.station.node import track_geometry
+
+    with resources.as_file(resources.files("common").joinpath(
+            "data", "survey_example.csv")) as path:
+        track = load_csv_track(path)
+    g = track_geometry(track)
+    left, right = (g["edges"][k] for k in ("left", "right"))
+    assert len(left) == len(right) > 10
+    (lx, ly), (rx, ry) = left[5], right[5]
+    assert math.hypot(lx - rx, ly - ry) == pytest.approx(3.5, abs=0.05)  # width_m = 3.5
