@@ -82,10 +82,11 @@ def run(args: argparse.Namespace) -> int:
     refuse_virtual(args.clock or raw.get("clock"))
     station = station_config(args)
 
-    def make(cfg, transport, run_dir, *node_args):
+    def make(cfg, transport, run_dir, *node_args, **node_kwargs):
         from tools.runner import make_operator
 
-        node = make_operator(cfg, transport, run_dir, *node_args, station=station)
+        node = make_operator(cfg, transport, run_dir, *node_args, station=station,
+                             **node_kwargs)
         print(f"srpt station: open {node.url}", file=sys.stderr, flush=True)
         if run_dir is not None:
             (run_dir / "station_url.txt").touch(mode=0o600)
