@@ -88,6 +88,12 @@ def run(args: argparse.Namespace) -> int:
         node = make_operator(cfg, transport, run_dir, *node_args, station=station,
                              **node_kwargs)
         print(f"srpt station: open {node.url}", file=sys.stderr, flush=True)
+        if station.host in ("0.0.0.0", "::"):  # noqa: S104 (every interface: say a name)
+            import socket
+
+            print(f"srpt station: from another machine: "
+                  f"{node.url.replace('127.0.0.1', socket.gethostname(), 1)}",
+                  file=sys.stderr, flush=True)
         if run_dir is not None:
             (run_dir / "station_url.txt").touch(mode=0o600)
             (run_dir / "station_url.txt").write_text(node.url + "\n")
