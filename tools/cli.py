@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "tools.cmd_nodes",
     "tools.cmd_station",
     "tools.cmd_certs",
+    "tools.cmd_keys",
     "tools.cmd_tune",
     "tools.cmd_bench",
     "tools.cmd_viz",

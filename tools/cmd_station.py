@@ -9,7 +9,8 @@ On one machine, ``srpt run --operator human`` starts the proxy, the vehicle and 
 together. On several: start the proxy where both sides reach it (``srpt netem --listen
 tcp/0.0.0.0:7447``), the vehicle (``srpt vehicle --connect tcp/PROXY:7447``) and the station
 (``srpt station --connect tcp/PROXY:7447``), all with the same ``--config`` (clock =
-"wall", the same run_id and wall_origin_unix_us, clocks synchronised by NTP).
+"wall", the same run_id and wall_origin_unix_us, clocks synchronised by NTP) and the run's
+keys (``--keys FILE``, as ``srpt operator``: the station signs as the operator).
 
 Drive with a gamepad or a wheel (the Gamepad API; mapping in ``--station-config``), or the
 keyboard: ↑/W throttle — hold it, it is the dead-man pedal —, ↓/S brake, ←/→ or A/D steer
@@ -60,6 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (the proxy's)")
     p.add_argument("--run-dir", type=Path, default=None, help="folder for this node's logs")
+    p.add_argument("--keys", type=Path, default=None, metavar="FILE",
+                   help="key file (srpt keys init; mode 0600): the operator's part; default "
+                        "auth.key_file, else $SRPT_KEYS")
     add_station_args(p)
     p.set_defaults(func=run)
 
