@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "tools.cmd_run",
     "tools.cmd_track",
     "tools.cmd_nodes",
+    "tools.cmd_station",
     "tools.cmd_certs",
     "tools.cmd_keys",
     "tools.cmd_tune",

@@ -96,7 +96,7 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
         if args.role == "netem":
             return _run_proxy(cfg, transport, run_dir, signals, keyring)
         return _run_node(args.role, cfg, transport, run_dir, timeout_s, signals, keyring,
-                         track)
+                         track, getattr(args, "make_node", None))  # srpt station's own
     finally:
         transport.close()
 
@@ -163,13 +163,13 @@ def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals, keyring) -> 
 
 
 def _run_node(role: str, cfg, transport, run_dir: Path, timeout_s: float,
-              signals: StopSignals, keyring, track=None) -> int:
+              signals: StopSignals, keyring, track=None, make=None) -> int:
     """The vehicle or the operator (on ``track``, None: the run's) until its end or a
-    signal."""
+    signal; ``make``: the node's factory instead of the role's (``srpt station``)."""
     from common.runtime import run_node
     from tools import runner
 
-    make = runner.make_vehicle if role == "vehicle" else runner.make_operator
+    make = make or (runner.make_vehicle if role == "vehicle" else runner.make_operator)
     node = make(cfg, transport, run_dir, keyring, track=track)
     try:
         run_node(node, timeout_s, signals.event)  # (a stop mid-run still calls finish())

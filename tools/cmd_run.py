@@ -17,7 +17,10 @@ marked "interrupted": true).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import sys
+import time
 from pathlib import Path
 
 from common import jsonio
@@ -61,6 +64,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mcap", type=Path, default=None, metavar="FILE",
                    help="also record the telemetry and write the run as an MCAP file "
                         "(srpt export)")
+    p.add_argument("--operator", choices=("model", "human"), default="model",
+                   help="model: the look-ahead driver or the human model (default); human: "
+                        "a person drives from the station's web page (srpt station; wall "
+                        "clock)")
+    p.add_argument("--start-in", type=float, default=10.0, metavar="S",
+                   help="--operator human: seconds from launch to the run's start, to open "
+                        "the page (default 10)")
+    from tools.cmd_station import add_station_args
+
+    add_station_args(p)
     p.set_defaults(func=run)
 
 
@@ -74,15 +87,28 @@ def _fmt(v, spec: str) -> str:
 
 
 def _run(args: argparse.Namespace, signals: StopSignals) -> int:
-    import sys
-
     from common.config import load_config
     from tools import runner
 
+    station = None
+    if args.operator == "human":
+        from tools.cmd_station import refuse_virtual, station_config
+
+        refuse_virtual(args.clock)
+        args.clock, station = "wall", station_config(args)
+        if station.port == 0:  # the page's address is printed before the station starts
+            station = dataclasses.replace(station, port=runner.free_port())
     cfg = load_config(args.config, args.overrides, mode=args.mode, delay=args.delay,
                       transport=args.transport, clock=args.clock, seed=args.seed,
                       noise_set=args.noise_set,
                       track=args.track, out_dir=args.out_dir)
+    if station is not None:
+        if args.start_in < 0:
+            raise ValueError(f"--start-in must be ≥ 0, got {args.start_in}")
+        cfg = dataclasses.replace(cfg, wall_origin_unix_us=time.time_ns() // 1000
+                                  + int((runner.WALL_START_S + args.start_in) * 1e6))
+        print(f"srpt run: the station's page: {station.url()} (the run starts in "
+              f"{runner.WALL_START_S + args.start_in:.0f} s)", file=sys.stderr, flush=True)
     viz = None
     if args.viewer or args.rrd or args.viz_connect:
         from tools.viz import VizOptions
@@ -90,7 +116,7 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
         viz = VizOptions(spawn=args.viewer, save=args.rrd, connect=tuple(args.viz_connect))
     try:
         summary = runner.run(cfg, viz=viz, telemetry_log=args.mcap is not None,
-                             stop=signals.event)
+                             stop=signals.event, station=station)
     except runner.NodeFailed as exc:  # the node's own message, no launcher traceback
         print(f"srpt run: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR if exc.user_error else EXIT_NODE_FAILED

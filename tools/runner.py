@@ -160,7 +160,14 @@ def make_vehicle(cfg: RunConfig, transport, run_dir: Path | None, keyring, plant
 
 
 def make_operator(cfg: RunConfig, transport, run_dir: Path | None, keyring,
-                  track: Track | None = None):
+                  track: Track | None = None, station=None):
+    """The operator node: the model's, or the person's (``station``: a
+    :class:`operator_side.station.config.StationConfig`)."""
+    if station is not None:
+        from operator_side.station.node import StationNode
+
+        return StationNode(cfg, transport, run_dir, track or load_track(cfg), station,
+                           auth=node_auth(cfg, keyring, "operator"))
     from operator_side.node import OperatorNode
 
     return OperatorNode(cfg, transport, run_dir, track or load_track(cfg),
@@ -175,7 +182,7 @@ def write_json(path: Path, data: dict) -> None:
 
 def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None,
                   telemetry_log: bool = False, stop: threading.Event | None = None,
-                  track: Track | None = None, keyring=None, bus=None) -> dict:
+                  track: Track | None = None, keyring=None, bus=None, station=None) -> dict:
     """All three nodes in this process on an in-memory bus (``viz``: a Rerun bridge too;
     ``telemetry_log``: record the telemetry, :mod:`tools.telemetry_log`; ``track``: the
     run's track if loaded already; ``keyring``: the run's keys, default
@@ -200,7 +207,7 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
     keyring = keyring or run_keyring(cfg)
     proxy = make_proxy(cfg, bus.transport(), run_dir, keyring)
     vehicle = make_vehicle(cfg, bus.transport(), run_dir, keyring, plant, nmpc, track)
-    operator = make_operator(cfg, bus.transport(), run_dir, keyring, track)
+    operator = make_operator(cfg, bus.transport(), run_dir, keyring, track, station)
     proxy.start()
     results: dict = {}
     try:
@@ -253,7 +260,7 @@ def node_command(role: str, run_dir: Path) -> list[str]:
 
 def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                   viz=None, telemetry_log: bool = False,
-                  stop: threading.Event | None = None, keyring=None) -> bool:
+                  stop: threading.Event | None = None, keyring=None, station=None) -> bool:
     """The three nodes as separate processes talking over Zenoh on loopback.
 
     The three start at once, none waits for another to be built: each opens its session
@@ -274,6 +281,8 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     vehicle and the operator so that it sees their first samples; ``telemetry_log``: a
     telemetry recorder in this process, a Zenoh client of the proxy too. ``keyring``: the
     run's keys (default :func:`run_keyring`); each node gets its part in its environment.
+    ``station``: the operator is ``srpt station`` with these settings (``station.toml`` in
+    the folder).
     """
     from common.auth import ENV_VAR
 
@@ -288,8 +297,13 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     grace_s = FAIL_GRACE_S  # how the nodes left running are stopped at the end
     try:
         for role in ROLES:
+            cmd = node_command(role, run_dir)
+            if role == "operator" and station is not None:
+                station.write(run_dir / "station.toml")
+                cmd = [*node_command("station", run_dir), "--station-config",
+                       str(run_dir / "station.toml")]
             with open(run_dir / f"{role}.stderr", "w") as err:
-                procs[role] = subprocess.Popen(node_command(role, run_dir), stdout=err,
+                procs[role] = subprocess.Popen(cmd, stdout=err,
                                                stderr=subprocess.STDOUT,
                                                env=node_env(keyring, role, env),
                                                process_group=0)
@@ -508,7 +522,7 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
 
 
 def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = False,
-        stop: threading.Event | None = None) -> dict:
+        stop: threading.Event | None = None, station=None) -> dict:
     """Prepare, execute and summarise one run; returns the summary.
 
     ``plant``, ``nmpc``: objects to reuse in-process (a sweep worker keeps one of each);
@@ -517,7 +531,9 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     ``viz`` (:class:`tools.viz.VizOptions`): log the run to Rerun alongside (a bridge
     thread in-process, an ``srpt viz`` process over Zenoh); its cost goes to
     ``viz_stats.json`` in the run folder. ``telemetry_log``: record the telemetry side
-    channel to ``telemetry.log`` in the run folder (``srpt run --mcap``).
+    channel to ``telemetry.log`` in the run folder (``srpt run --mcap``). ``station``
+    (:class:`operator_side.station.config.StationConfig`): a person drives, from the
+    station's web page (wall clock).
 
     The configuration is checked first (:func:`tools.preflight.check_run`: ValueError or
     FileNotFoundError naming the cause, before any folder or node). ``stop`` (an event a
@@ -534,8 +550,8 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     interrupted = False
     if cfg.transport == "inprocess":
         results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log, stop, track,
-                                keyring)
+                                keyring, station=station)
     else:
         interrupted = run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log,
-                                    stop=stop, keyring=keyring)
+                                    stop=stop, keyring=keyring, station=station)
     return summarize(cfg, run_dir, time.perf_counter() - t0, results, interrupted)
