@@ -41,17 +41,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     for role, text in ROLES.items():
         p = sub.add_parser(role, help=f"start {text} alone", description=__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
-        add_config_args(p)
-        p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                       help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 "
-                            "(tls/... with zenoh.tls_dir)")
-        p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                       help="Zenoh endpoint to connect to")
-        p.add_argument("--run-dir", type=Path, default=None, help="folder for this node's logs")
-        p.add_argument("--keys", type=Path, default=None, metavar="FILE",
-                       help="key file (srpt keys init; mode 0600); default auth.key_file, "
-                            "else $SRPT_KEYS")
+        add_node_args(p)
         p.set_defaults(func=run_role, role=role)
+
+
+def add_node_args(p: argparse.ArgumentParser) -> None:
+    """What every node's command takes: the run's configuration, endpoints, logs, keys."""
+    add_config_args(p)
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 "
+                        "(tls/... with zenoh.tls_dir)")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (the proxy's, for the vehicle and "
+                        "the operator)")
+    p.add_argument("--run-dir", type=Path, default=None, help="folder for this node's logs")
+    p.add_argument("--keys", type=Path, default=None, metavar="FILE",
+                   help="key file (srpt keys init; mode 0600) with this role's part; default "
+                        "auth.key_file, else $SRPT_KEYS")
 
 
 def run_role(args: argparse.Namespace) -> int:

@@ -92,9 +92,10 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
 
     station = None
     if args.operator == "human":
-        from tools.cmd_station import refuse_virtual, station_config
+        from operator_side.station.config import require_wall_clock
+        from tools.cmd_station import station_config
 
-        refuse_virtual(args.clock)
+        require_wall_clock(args.clock)
         args.clock, station = "wall", station_config(args)
         if station.port == 0:  # the page's address is printed before the station starts
             station = dataclasses.replace(station, port=runner.free_port())

@@ -24,7 +24,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from tools.cli_common import add_config_args
+from tools.cmd_nodes import add_node_args
 
 
 def add_station_args(p: argparse.ArgumentParser) -> None:
@@ -53,37 +53,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("station", help="start the operator station: a person drives from "
                        "a web page", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_config_args(p)
+    add_node_args(p)
     p.add_argument("--clock", choices=("wall", "virtual"), default=None,
                    help="wall (default; virtual is refused: a person drives in real time)")
-    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on")
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to (the proxy's)")
-    p.add_argument("--run-dir", type=Path, default=None, help="folder for this node's logs")
-    p.add_argument("--keys", type=Path, default=None, metavar="FILE",
-                   help="key file (srpt keys init; mode 0600): the operator's part; default "
-                        "auth.key_file, else $SRPT_KEYS")
     add_station_args(p)
     p.set_defaults(func=run)
 
 
-def refuse_virtual(clock: str | None) -> None:
-    """``ValueError`` for a virtual clock: a person drives in real time."""
-    if clock == "virtual":
-        raise ValueError("the operator station runs on the wall clock only (a person "
-                         "drives in real time): use --clock wall (clock = \"wall\" in the "
-                         "run's config, for every node of the run)")
-
-
 def run(args: argparse.Namespace) -> int:
     from common.config import merge_override, parse_override, read_toml
+    from operator_side.station.config import require_wall_clock
     from tools import cmd_nodes
 
     raw = read_toml(args.config, "config file") if args.config else {}
     for text in args.overrides:
         merge_override(raw, *parse_override(text))
-    refuse_virtual(args.clock or raw.get("clock"))
+    require_wall_clock(args.clock or raw.get("clock"))
     station = station_config(args)
 
     def make(cfg, transport, run_dir, *node_args, **node_kwargs):

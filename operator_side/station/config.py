@@ -17,6 +17,16 @@ from pathlib import Path
 from common.config import build, read_toml, to_dict, toml_dumps
 from operator_side.station.pilot import PilotParams
 
+
+def require_wall_clock(clock: str | None) -> None:
+    """``ValueError`` unless the run's clock is the wall clock (None: the default, wall):
+    a person drives in real time."""
+    if clock not in (None, "wall"):
+        raise ValueError("the operator station runs on the wall clock only (a person drives "
+                         f"in real time), not {clock!r}: use --clock wall (clock = \"wall\" "
+                         "in the run's config, for every node of the run)")
+
+
 _PEDAL = re.compile(r"^(axis|button):(\d{1,2})(:invert)?$")
 LOOPBACK_NAMES = ("localhost",)
 

@@ -35,7 +35,7 @@ from common.track import Track
 from common.transport import Transport
 from operator_side.human_model import reference_pose
 from operator_side.node import OperatorNode
-from operator_side.station.config import StationConfig
+from operator_side.station.config import StationConfig, require_wall_clock
 from operator_side.station.pilot import (
     PilotInput,
     arc_points,
@@ -98,10 +98,7 @@ class StationNode(OperatorNode):
 
     def __init__(self, cfg: RunConfig, transport: Transport, out_dir: Path | None,
                  track: Track, station: StationConfig, **node_kwargs):
-        if cfg.clock != "wall":
-            raise ValueError("the operator station runs on the wall clock (a person drives "
-                             f"in real time); the run's clock is {cfg.clock!r}: use "
-                             "--clock wall (clock = \"wall\" in the run's config)")
+        require_wall_clock(cfg.clock)
         super().__init__(cfg, transport, out_dir, track, **node_kwargs)
         self.station = station.resolved()
         if self.station.exposed and not self.station.token:
