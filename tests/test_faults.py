@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from common.config import load_config
 from common.lifecycle import PeerLoss
@@ -256,9 +257,12 @@ def _pid_of(role: str, run_dir: Path) -> int:
 
 @pytest.mark.slow
 def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
-    cfg, run_dir = runner.prepare_run(load_config(
-        None, [*LONG, "vehicle.max_time_s=60.0"], mode="lad", clock="wall", delay="paper",
-        out_dir=str(tmp_path)))
+    """The proxy SIGKILLed mid-run: srpt run stops the others at once and still leaves a
+    partial summary (the lap so far, ``failed`` naming the proxy)."""
+    cfg = load_config(None, [*LONG, "vehicle.max_time_s=60.0", 'run_id="killed"'],
+                      mode="lad", clock="wall", delay="paper", transport="zenoh",
+                      out_dir=str(tmp_path))
+    run_dir = tmp_path / "killed"
     killed: list[float] = []
 
     def kill_proxy():
@@ -272,7 +276,7 @@ def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
     t = threading.Thread(target=kill_proxy, daemon=True)
     t.start()
     with pytest.raises(runner.NodeFailed, match="netem was killed by SIGKILL") as exc:
-        runner.run_processes(cfg, run_dir)
+        runner.run(cfg)
     after_s = time.monotonic() - killed[0]
     print(f"\n[figure] srpt run, proxy SIGKILLed: launcher done (others stopped) after "
           f"{after_s:.2f} s")
@@ -281,6 +285,11 @@ def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
     for role in ("vehicle", "operator"):  # they were stopped, not left behind
         with pytest.raises(AssertionError):
             _pid_of(role, run_dir)
+    part = exc.value.summary
+    assert part == json.loads((run_dir / "summary.json").read_text())
+    assert part["failed"] == {"node": "netem", "message": str(exc.value)}
+    assert not part["completed"] and part["sim_time_s"] > 1.0
+    assert part["regions"]["A"]["dy_max_m"] is not None  # the lap so far, scored
 
 
 # --- clean ends -----------------------------------------------------------------------------
@@ -382,6 +391,7 @@ def test_signal_on_srpt_run_writes_a_partial_summary_and_exits_130(tmp_path, cas
     out = tmp_path / "runs"
     cmd = [sys.executable, "-m", "tools.cli", "run", "--mode", "lad", "--delay", "paper",
            "--transport", transport, "--clock", clock, "--out-dir", str(out),
+           "--mcap", str(tmp_path / "run.mcap"),
            *(a for s in [*LONG, "vehicle.max_time_s=600.0"] for a in ("--set", s))]
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
@@ -411,6 +421,10 @@ def test_signal_on_srpt_run_writes_a_partial_summary_and_exits_130(tmp_path, cas
     traj = np.genfromtxt(run_dir / "vehicle_traj.csv", delimiter=",", names=True)
     assert abs(traj["t_s"][-1] + 0.01 - summary["sim_time_s"]) < 0.05  # the lap so far
     assert wall_s < 15
+    with open(tmp_path / "run.mcap", "rb") as f:  # --mcap: the lap so far too
+        poses = [m.log_time for _, ch, m in make_reader(f).iter_messages()
+                 if ch.topic == "/vehicle/pose"]
+    assert len(poses) > 50 and abs(poses[-1] / 1e9 - summary["sim_time_s"]) < 0.2
 
 
 def test_a_vehicle_without_a_result_is_scored_from_its_trajectory(tmp_path):

@@ -160,6 +160,20 @@ def test_cli_export_and_run_mcap(recorded, tmp_path, capsys):
     assert len(msgs["/vehicle/nmpc_path"]) > 10 and s["completed"]
 
 
+@pytest.mark.slow
+def test_wall_clock_run_exports_its_start_up_events_at_t0(tmp_path):
+    """On the wall clock the nodes see their peers before the run's t = 0 (negative event
+    times): those are stamped 0, not a failed export."""
+    cfg = load_config(None, ["vehicle.s_end_m=10", f"out_dir={tmp_path}"],
+                      mode="srpt-actual", transport="inprocess", delay="paper", clock="wall")
+    summary = runner.run(cfg)
+    events = json.loads((tmp_path / summary["run_id"] / "vehicle_result.json").read_text())
+    assert min(e[0] for e in events["events"]) < 0  # what this test is about
+    export_mcap(summary["run_dir"], tmp_path / "wall.mcap")
+    msgs, _, times = read_back(tmp_path / "wall.mcap")
+    assert times["/events"][0] == 0 and times["/events"] == sorted(times["/events"])
+    assert any("alive" in m.message for m in msgs["/events"])
+
 
 @pytest.mark.slow
 def test_run_mcap_over_zenoh_records_the_nmpc_path(tmp_path, capsys):

@@ -86,6 +86,15 @@ def _fmt(v, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
+def _write_summary(path: Path | None, summary: dict) -> str:
+    """The summary as JSON text, also written to ``path`` (``--summary``) if given."""
+    text = jsonio.dumps(summary, indent=2)
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
+    return text
+
+
 def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     from common.config import load_config
     from tools import runner
@@ -120,13 +129,14 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
                              stop=signals.event, station=station)
     except runner.NodeFailed as exc:  # the node's own message, no launcher traceback
         print(f"srpt run: {exc}", file=sys.stderr)
+        if exc.summary is not None:
+            _write_summary(args.summary, exc.summary)
+            print(f"srpt run: the lap so far ({exc.summary['sim_time_s']:.2f} s simulated) "
+                  f"in {Path(exc.summary['run_dir']) / 'summary.json'}", file=sys.stderr)
         return EXIT_USER_ERROR if exc.user_error else EXIT_NODE_FAILED
     from common.metrics import format_region_table  # numpy: after the node processes started
 
-    text = jsonio.dumps(summary, indent=2)
-    if args.summary:
-        args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(text + "\n")
+    text = _write_summary(args.summary, summary)
     if args.json:
         print(text)
     else:
@@ -153,16 +163,16 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
 
             print(format_cost(json.loads(viz_stats.read_text())))
         print(f"run folder: {summary['run_dir']}")
-    if summary["interrupted"]:
-        print(f"srpt run: interrupted by {signals.name or 'a stop'} after "
-              f"{summary['sim_time_s']:.2f} s simulated; partial summary in "
-              f"{Path(summary['run_dir']) / 'summary.json'}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    if args.mcap is not None:
+    if args.mcap is not None:  # (an interrupted run's too: the lap so far)
         from tools.cmd_export import print_export
         from tools.mcap_export import export_mcap
 
         result = export_mcap(summary["run_dir"], args.mcap)
         if not args.json:
             print_export(result, args.mcap)
+    if summary["interrupted"]:
+        print(f"srpt run: interrupted by {signals.name or 'a stop'} after "
+              f"{summary['sim_time_s']:.2f} s simulated; partial summary in "
+              f"{Path(summary['run_dir']) / 'summary.json'}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     return 0 if summary["completed"] else EXIT_LAP_INCOMPLETE

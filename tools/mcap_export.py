@@ -73,7 +73,9 @@ EVENT_LEVEL = {"safe_stop": Log.WARNING, "fallback": Log.WARNING, "rejected": Lo
 
 
 def _ns(t_us: int | float) -> int:
-    return int(round(t_us * 1000))
+    """Run time in µs as MCAP's unsigned ns; before t = 0 (a wall-clock run's start-up:
+    peers appearing, an early rejection) at t = 0."""
+    return max(int(round(t_us * 1000)), 0)
 
 
 def _stamp(t_us: int | float) -> timestamp_pb2.Timestamp:

@@ -71,6 +71,9 @@ class NodeFailed(RuntimeError):
         self.role = role
         self.user_error = user_error
         """The node stopped on a user's mistake (it exited 2 with a one-line error)."""
+        self.summary: dict | None = None
+        """The run's partial summary (:func:`run` sets it, also in ``summary.json``), with
+        ``failed`` naming this node; None if it could not be made."""
 
 
 def load_track(cfg: RunConfig) -> Track:
@@ -439,14 +442,17 @@ def vehicle_result_from_trajectory(cfg: RunConfig, run_dir: Path) -> dict:
 
 
 def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
-              results: dict | None = None, interrupted: bool = False) -> dict:
+              results: dict | None = None, interrupted: bool = False,
+              failed: NodeFailed | None = None) -> dict:
     """summary.json from the nodes' results (issue-3 schema; keys only ever added).
 
     ``results``: ``{"vehicle", "operator", "netem"}`` as :func:`run_inprocess` returns
     them; without (the nodes ran as processes), the result files in ``run_dir``.
     ``interrupted``: the run was stopped before its end (the vehicle's result may then
     be missing: its trajectory file is scored instead); the summary says so, as it does
-    when the vehicle's result is marked interrupted.
+    when the vehicle's result is marked interrupted. ``failed``: a node failed and the
+    others were stopped (a partial summary as for ``interrupted``; ``failed`` names the
+    node and its message, else it is null).
 
     ``messages.rejected`` counts every message rejected (by a node or the proxy), its
     reasons in ``rejections.by_reason``; ``rejections.duplicates`` the copies of a message
@@ -458,7 +464,7 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
                    "operator": _read_json(run_dir / "operator_result.json"),
                    "netem": _read_json(run_dir / "netem_stats.json")}
     veh = results["vehicle"]
-    if veh is None and interrupted:
+    if veh is None and (interrupted or failed is not None):
         veh = vehicle_result_from_trajectory(cfg, run_dir)
     interrupted = bool(interrupted or veh.get("interrupted", False))
     op = results.get("operator") or {"operator_messages": {}}
@@ -480,8 +486,9 @@ def summarize(cfg: RunConfig, run_dir: Path, wall_time_s: float,
         "seed": cfg.seed,
         "transport": cfg.transport,
         "clock": cfg.clock,
-        "completed": veh["completed"] and not interrupted,
+        "completed": veh["completed"] and not interrupted and failed is None,
         "interrupted": interrupted,
+        "failed": None if failed is None else {"node": failed.role, "message": str(failed)},
         "off_course": veh["off_course"],
         "sim_time_s": veh["sim_time_s"],
         "wall_time_s": wall_time_s,
@@ -552,6 +559,14 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
         results = run_inprocess(cfg, run_dir, plant, viz, nmpc, telemetry_log, stop, track,
                                 keyring, station=station)
     else:
-        interrupted = run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log,
-                                    stop=stop, keyring=keyring, station=station)
+        try:
+            interrupted = run_processes(cfg, run_dir, viz=viz, telemetry_log=telemetry_log,
+                                        stop=stop, keyring=keyring, station=station)
+        except NodeFailed as exc:  # what the others left, scored (the failure stays the error)
+            try:
+                exc.summary = summarize(cfg, run_dir, time.perf_counter() - t0, None,
+                                        failed=exc)
+            except (OSError, ValueError, KeyError, TypeError, IndexError) as why:
+                exc.add_note(f"no partial summary: {type(why).__name__}: {why}")
+            raise
     return summarize(cfg, run_dir, time.perf_counter() - t0, results, interrupted)
