@@ -93,28 +93,32 @@ def tag(key: bytes, run_id: str, stream: str, body: bytes) -> bytes:
 class Sealer:
     """Seals and opens one stream under one run key."""
 
-    __slots__ = ("_key", "_prefix", "label")
+    __slots__ = ("_base", "label")
 
     def __init__(self, key: bytes, run_id: str, stream: str, label: str = ""):
-        self._key = key
-        self._prefix = _prefix(run_id, stream)
+        # BLAKE2b keyed with ``key`` that has absorbed the stream's prefix: a tag copies
+        # this state and hashes the body (the same digest as hashing prefix + body, without
+        # the key's block and the prefix per message, nor joining them to the body)
+        self._base = hashlib.blake2b(_prefix(run_id, stream), key=key, digest_size=TAG_BYTES)
         self.label = label
 
     def mac(self, body: bytes) -> bytes:
         """The tag of ``body``."""
-        return hashlib.blake2b(self._prefix + body, key=self._key,
-                               digest_size=TAG_BYTES).digest()
+        h = self._base.copy()
+        h.update(body)
+        return h.digest()
 
     def seal(self, body: bytes) -> bytes:
         """``body`` followed by its tag."""
-        return body + hashlib.blake2b(self._prefix + body, key=self._key,
-                                      digest_size=TAG_BYTES).digest()
+        h = self._base.copy()
+        h.update(body)
+        return body + h.digest()
 
     def check(self, body: bytes, tag_: bytes) -> None:
         """:class:`AuthError` ``tag`` unless ``tag_`` is the tag of ``body``."""
-        want = hashlib.blake2b(self._prefix + body, key=self._key,
-                               digest_size=TAG_BYTES).digest()
-        if not hmac.compare_digest(want, tag_):
+        h = self._base.copy()
+        h.update(body)
+        if not hmac.compare_digest(h.digest(), tag_):
             raise AuthError("tag", f"bad {self.label} tag")
 
     def open(self, sealed) -> bytes:
@@ -125,9 +129,9 @@ class Sealer:
         if len(sealed) <= TAG_BYTES:
             raise AuthError("tag", f"{len(sealed)} bytes: too short for a {self.label} tag")
         body = sealed[:-TAG_BYTES]
-        want = hashlib.blake2b(self._prefix + body, key=self._key,
-                               digest_size=TAG_BYTES).digest()
-        if not hmac.compare_digest(want, sealed[-TAG_BYTES:]):
+        h = self._base.copy()
+        h.update(body)
+        if not hmac.compare_digest(h.digest(), sealed[-TAG_BYTES:]):
             raise AuthError("tag", f"bad {self.label} tag")
         return body
 
