@@ -13,7 +13,12 @@ import pytest
 from common.config import load_config
 from common.pose import Pose2
 from operator_side.human_model import HumanModelParams, decide_reference, reference_pose
-from operator_side.station.config import StationConfig, load_station_config, page_url
+from operator_side.station.config import (
+    StationConfig,
+    is_loopback,
+    load_station_config,
+    page_url,
+)
 from operator_side.station.pilot import (
     PilotParams,
     arc,
@@ -143,6 +148,31 @@ def test_server_with_a_token_refuses_requests_without_it():
         assert server.refused == 3
     finally:
         server.close()
+
+
+def test_loopback_server_answers_only_for_a_loopback_host():
+    """No token on loopback, so no other name: a page elsewhere whose name resolves to
+    127.0.0.1 (DNS rebinding) is refused."""
+    server = StationServer("127.0.0.1", 0, "", lambda obj, t: None, lambda: {})
+    server.start()
+    try:
+        base = f"http://127.0.0.1:{server.port}/"
+        for host, status in ((f"127.0.0.1:{server.port}", 200),
+                             (f"localhost:{server.port}", 200),
+                             (f"[::1]:{server.port}", 200),
+                             (f"evil.example:{server.port}", 403), ("10.0.0.1", 403)):
+            req = urllib.request.Request(base, headers={"Host": host})
+            try:
+                with urllib.request.urlopen(req, timeout=5) as r:
+                    got = r.status
+            except urllib.error.HTTPError as exc:
+                got = exc.code
+            assert got == status, host
+        assert server.refused == 2
+    finally:
+        server.close()
+    assert is_loopback("127.0.0.2") and is_loopback("[::1]") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("car.local")  # noqa: S104
 
 
 def test_server_publishes_from_another_thread_without_a_page():

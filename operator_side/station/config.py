@@ -18,6 +18,18 @@ from common.config import build, read_toml, to_dict, toml_dumps
 from operator_side.station.pilot import PilotParams
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an address, ``[::1]``, or a name) is this machine's loopback; a
+    name other than ``localhost`` may be reachable from elsewhere: not loopback."""
+    host = host.strip("[]")
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def require_wall_clock(clock: str | None) -> None:
     """``ValueError`` unless the run's clock is the wall clock (None: the default, wall):
     a person drives in real time."""
@@ -111,12 +123,7 @@ class StationConfig:
     @property
     def exposed(self) -> bool:
         """Whether the server listens beyond loopback (then the token is required)."""
-        if self.host in LOOPBACK_NAMES:
-            return False
-        try:
-            return not ipaddress.ip_address(self.host).is_loopback
-        except ValueError:  # a host name: assume it is reachable from elsewhere
-            return True
+        return not is_loopback(self.host)
 
     def resolved(self) -> StationConfig:
         """With the per-run token drawn when exposed and none was given."""

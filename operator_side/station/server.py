@@ -6,9 +6,11 @@ a lock and a wake-up call, no I/O) and reads the newest input through the callba
 store; each page is sent only the newest view when it is ready for one (a slow page skips
 views, it never queues them).
 
-Access: bound to loopback there is no token; exposed (``--host``), every request must
-carry the per-run token, as ``?token=…`` (the page's first request, which sets a cookie
-for the others) or that cookie. A websocket from another origin than the page's is refused.
+Access: bound to loopback there is no token, and only requests for a loopback host are
+served (a ``Host:`` of another name is refused: a web page elsewhere cannot reach the
+station through DNS rebinding); exposed (``--host``), every request must carry the per-run
+token, as ``?token=…`` (the page's first request, which sets a cookie for the others) or
+that cookie. A websocket from another origin than the page's is refused.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pathlib import Path
 
 from aiohttp import WSMsgType, web
 
-from operator_side.station.config import page_url
+from operator_side.station.config import is_loopback, page_url
 
 COOKIE = "srpt_station_token"
 STATIC_FILES = ("index.html", "station.js", "autopilot.js")
@@ -155,6 +157,11 @@ class StationServer:
 
     @web.middleware
     async def _guard(self, request: web.Request, handler):
+        if not self.token and not is_loopback(request.url.host or ""):
+            self.refused += 1
+            return web.Response(status=403, text=f"srpt station: served on loopback, it "
+                                f"answers only for 127.0.0.1 or localhost, not "
+                                f"{request.host!r} (--host exposes it, with a token)\n")
         if not self._authorised(request):
             self.refused += 1
             return web.Response(status=403, text="srpt station: this page needs the access "
