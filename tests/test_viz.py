@@ -300,3 +300,23 @@ def test_zenoh_run_records_what_the_inprocess_run_records(recorded, tmp_path):
         assert b[path]["t_s"] == a[path]["t_s"], path
         assert b[path]["cols"] == a[path]["cols"], path
     assert RrdReader(rrd).recordings()[0].recording_id == run_recording_id(zsum["run_id"])
+
+
+def test_a_viewer_without_a_display_is_refused_before_the_run(monkeypatch, capsys):
+    """Spawning a viewer on a machine without a screen fails inside Rerun and holds the
+    run's end ~20 s; it is one line up front instead, naming what works."""
+    from tools.cli import main
+    from tools.viz import VizOptions, has_display
+
+    assert has_display({"DISPLAY": ":0"}, "linux")
+    assert has_display({"WAYLAND_DISPLAY": "wayland-0"}, "linux")
+    assert not has_display({}, "linux") and has_display({}, "darwin")
+    for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setattr("sys.platform", "linux")
+    with pytest.raises(ValueError, match="needs a display"):
+        VizOptions(spawn=True)
+    VizOptions(save="x.rrd")  # the other sinks need none
+    assert main(["run", "--viewer"]) == 2
+    err = capsys.readouterr().err
+    assert "needs a display" in err and "--rrd FILE" in err and "Traceback" not in err

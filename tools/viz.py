@@ -36,6 +36,7 @@ Several bridges (e.g. one per host, each with ``only``) logging one run share a 
 from __future__ import annotations
 
 import math
+import os
 import re
 import shutil
 import sys
@@ -170,6 +171,12 @@ class VizOptions:
     def __post_init__(self):
         if not (self.spawn or self.connect or self.save or self.serve_port is not None):
             raise ValueError("no Rerun sink: give spawn, connect, save or serve_port")
+        if self.spawn and not has_display():  # the viewer would fail, the run wait for it
+            raise ValueError("a Rerun viewer needs a display here (DISPLAY and WAYLAND_DISPLAY "
+                             "are unset): save the recording (srpt run --rrd FILE, srpt viz "
+                             "--save FILE; then 'rerun FILE' where there is a screen), or "
+                             "stream it to a viewer elsewhere (srpt run --viz-connect, srpt viz "
+                             "--connect rerun+http://HOST:9876/proxy)")
 
     def cli_args(self) -> list[str]:
         """The same options as ``srpt viz`` arguments."""
@@ -183,6 +190,14 @@ class VizOptions:
         if self.recording_id:
             out += ["--recording-id", self.recording_id]
         return out
+
+
+def has_display(environ=os.environ, platform: str = sys.platform) -> bool:
+    """Whether a window can open: on Linux and the BSDs an X or Wayland display is set;
+    elsewhere (macOS, Windows) assumed."""
+    if not platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
+        return True
+    return any(environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
 def _rerun_executable() -> str | None:
