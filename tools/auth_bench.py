@@ -37,6 +37,7 @@ from common.messages import (
 from common.runtime import Inbox, RunLog
 from common.transport import InMemoryBus
 from netem.models import LinkConfig
+from tools.cli_common import best_per_call_s
 
 RUN = "bench"
 
@@ -53,13 +54,7 @@ def _state(seq: int, t_us: int) -> VehicleState:
 
 
 def _best_us(fn, n: int, repeat: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        best = min(best, time.perf_counter() - t0)
-    return best / n * 1e6
+    return best_per_call_s(fn, n, repeat) * 1e6
 
 
 def _inbox(direction: str, accept, auth: Auth) -> Inbox:

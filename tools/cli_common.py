@@ -9,6 +9,7 @@ import argparse
 import os
 import signal
 import threading
+import time
 from pathlib import Path
 
 USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, PermissionError,
@@ -83,3 +84,15 @@ class StopSignals:
         for s, old in self._old.items():
             signal.signal(s, old)
         self._old.clear()
+
+
+def best_per_call_s(fn, calls: int, repeat: int = 5) -> float:
+    """Wall time of one call of ``fn``, s: the best of ``repeat`` loops of ``calls``
+    (benchmarks print ratios of these measured side by side, not absolute times)."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, time.perf_counter() - t0)
+    return best / calls

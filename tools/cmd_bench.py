@@ -37,6 +37,8 @@ import json
 import platform
 import time
 
+from tools.cli_common import best_per_call_s
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks (figures printed, never asserted)",
@@ -154,14 +156,7 @@ def _time_compiled_call(plant, calls: int, repeat: int = 3) -> float:
 
     V_REF_MPS = VehicleNodeConfig.speed_kph / 3.6  # noqa: N806
     plant.step(initial_state(V_REF_MPS), target_input(0.05, 0.0), uniform_env(1.0))
-    run = plant._fast._eval
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            run()
-        best = min(best, time.perf_counter() - t0)
-    return best / calls
+    return best_per_call_s(plant._fast._eval, calls, repeat)
 
 
 def bench_plant(args: argparse.Namespace) -> int:
