@@ -95,6 +95,18 @@ def _write_summary(path: Path | None, summary: dict) -> str:
     return text
 
 
+def _export_mcap(args: argparse.Namespace, run_dir: str) -> None:
+    """``--mcap FILE``: the run folder as an MCAP recording."""
+    if args.mcap is None:
+        return
+    from tools.cmd_export import print_export
+    from tools.mcap_export import export_mcap
+
+    result = export_mcap(run_dir, args.mcap)
+    if not args.json:
+        print_export(result, args.mcap)
+
+
 def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     from common.config import load_config
     from tools import runner
@@ -133,6 +145,7 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
             _write_summary(args.summary, exc.summary)
             print(f"srpt run: the lap so far ({exc.summary['sim_time_s']:.2f} s simulated) "
                   f"in {Path(exc.summary['run_dir']) / 'summary.json'}", file=sys.stderr)
+            _export_mcap(args, exc.summary["run_dir"])
         return EXIT_USER_ERROR if exc.user_error else EXIT_NODE_FAILED
     from common.metrics import format_region_table  # numpy: after the node processes started
 
@@ -163,13 +176,7 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
 
             print(format_cost(json.loads(viz_stats.read_text())))
         print(f"run folder: {summary['run_dir']}")
-    if args.mcap is not None:  # (an interrupted run's too: the lap so far)
-        from tools.cmd_export import print_export
-        from tools.mcap_export import export_mcap
-
-        result = export_mcap(summary["run_dir"], args.mcap)
-        if not args.json:
-            print_export(result, args.mcap)
+    _export_mcap(args, summary["run_dir"])  # (an interrupted run's too: the lap so far)
     if summary["interrupted"]:
         print(f"srpt run: interrupted by {signals.name or 'a stop'} after "
               f"{summary['sim_time_s']:.2f} s simulated; partial summary in "
