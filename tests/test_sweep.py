@@ -275,7 +275,11 @@ def test_a_killed_workers_point_is_retried_once_then_failed(tmp_path):
         with Client(cluster) as c:
             folder = tmp_path / "runs" / watched
             while not stop.is_set() and len(kills) < 2:
-                if folder.exists() and folder.stat().st_mtime > (kills[-1] if kills else 0):
+                try:  # the point's folder made (again) since the last kill
+                    started = folder.stat().st_mtime > (kills[-1] if kills else 0)
+                except FileNotFoundError:  # not yet, or removed for the retry meanwhile
+                    started = False
+                if started:
                     for pid in c.run(os.getpid).values():
                         os.kill(pid, signal.SIGKILL)
                     kills.append(time.time())
