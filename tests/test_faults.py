@@ -243,16 +243,33 @@ def test_first_node_error_ends_the_run_with_that_nodes_message(tmp_path):
     assert after_s < 10
 
 
-def _pid_of(role: str, run_dir: Path) -> int:
-    """The process of node ``role`` of the run in ``run_dir`` (from /proc)."""
+def _stat(pid) -> tuple[str, str, int]:
+    """(name, state, parent pid) of process ``pid`` from /proc (OSError if it is gone)."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    state, ppid = stat[stat.rindex(")") + 2:].split()[:2]
+    return stat[stat.index("(") + 1:stat.rindex(")")], state, int(ppid)
+
+
+def _node_pids(launcher: int) -> dict[str, int]:
+    """The running node processes of ``srpt run`` (process ``launcher``), by role: a node's
+    name is ``srpt-ROLE``, its parent the launcher's fork server (tools/node_process.py)."""
+    out = {}
     for d in Path("/proc").iterdir():
         try:
-            cmd = (d / "cmdline").read_bytes().split(b"\0")
+            name, state, ppid = _stat(d.name)
+            if name.startswith("srpt-") and state != "Z" and _stat(ppid)[2] == launcher:
+                out[name.removeprefix("srpt-")] = int(d.name)
         except (OSError, ValueError):
             continue
-        if role.encode() in cmd and str(run_dir).encode() in cmd:
-            return int(d.name)
-    raise AssertionError(f"no {role} process")
+    return out
+
+
+def _running(pid: int) -> bool:
+    """Process ``pid`` exists and is not a zombie."""
+    try:
+        return _stat(pid)[1] != "Z"
+    except OSError:
+        return False
 
 
 @pytest.mark.slow
@@ -270,7 +287,7 @@ def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
             wait_for(lambda: traj_time_s(run_dir) > 1.0, 60, "the vehicle did not start")
         except AssertionError:
             return
-        os.kill(_pid_of("netem", run_dir), signal.SIGKILL)
+        os.kill(_node_pids(os.getpid())["netem"], signal.SIGKILL)
         killed.append(time.monotonic())
 
     t = threading.Thread(target=kill_proxy, daemon=True)
@@ -282,9 +299,7 @@ def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
           f"{after_s:.2f} s")
     assert not exc.value.user_error
     assert after_s < 10
-    for role in ("vehicle", "operator"):  # they were stopped, not left behind
-        with pytest.raises(AssertionError):
-            _pid_of(role, run_dir)
+    assert _node_pids(os.getpid()) == {}  # the others were stopped, not left behind
     part = exc.value.summary
     assert part == json.loads((run_dir / "summary.json").read_text())
     assert part["failed"] == {"node": "netem", "message": str(exc.value)}
@@ -460,18 +475,6 @@ def test_peer_loss_ends_only_after_the_grace():
     assert loss.expired() and loss.losses == 2
 
 
-def _pids_of_run(run_dir: Path) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        try:
-            cmd = (d / "cmdline").read_bytes()
-        except (OSError, ValueError):
-            continue
-        if str(run_dir).encode() in cmd and d.name.isdigit():
-            out.append(int(d.name))
-    return out
-
-
 @pytest.mark.slow
 def test_nodes_stop_when_srpt_run_is_killed(tmp_path):
     """SIGKILL leaves the launcher no chance to stop its nodes: they stop by themselves."""
@@ -480,20 +483,24 @@ def test_nodes_stop_when_srpt_run_is_killed(tmp_path):
                           "--out-dir", str(out), "--set", "vehicle.max_time_s=600.0",
                           *(a for s in LONG for a in ("--set", s))], cwd=ROOT,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    nodes: dict[str, int] = {}
     try:
         wait_for(lambda: any(f.stat().st_size > 20_000 for f in out.glob("*/vehicle.log")),
                  90, "the run did not start")
         (run_dir,) = out.iterdir()
+        nodes = _node_pids(p.pid)
+        assert set(nodes) == {"netem", "vehicle", "operator"}
         p.kill()
         p.wait()
         t0 = time.monotonic()
-        wait_for(lambda: not _pids_of_run(run_dir), 30, "nodes left running")
+        wait_for(lambda: not any(map(_running, nodes.values())), 30, "nodes left running")
         gone_s = time.monotonic() - t0
     finally:
         if p.poll() is None:
             p.kill()
-        for pid in _pids_of_run(out):
-            os.kill(pid, signal.SIGKILL)
+        for pid in nodes.values():
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)
     print(f"\n[figure] srpt run SIGKILLed: its nodes gone {gone_s:.2f} s later")
     assert json.loads((run_dir / "vehicle_result.json").read_text())["interrupted"]
     assert "stopped by SIGTERM" in (run_dir / "vehicle.stderr").read_text()

@@ -166,21 +166,28 @@ def test_building_and_projecting_on_the_track_needs_no_scipy():
 
 
 def test_the_launcher_starts_the_node_processes_before_heavy_imports(tmp_path):
-    """``srpt run`` over Zenoh spawns its three node processes before it imports casadi,
-    zenoh or the track (the report's table is formatted after the run; numpy is there for
-    the preflight's link models), so their start-up is not delayed by what the launcher
-    does not need."""
+    """``srpt run`` over Zenoh asks its fork server for the three nodes before it imports
+    casadi, zenoh or the track itself (the report's table is formatted after the run;
+    numpy is there for the preflight's link models), and the server, which imports them
+    for the nodes, was started before the launcher's checks (tools/node_process.py)."""
     heavy = ("casadi", "zenoh", "scipy", "common.track", "common.metrics")
-    code = ("import subprocess, sys, tools.cli\n"
+    code = ("import sys, tools.cli, tools.node_process, tools.preflight\n"
+            "from multiprocessing import forkserver\n"
             "class Spawned(Exception): pass\n"
-            "def popen(*a, **k):\n"
-            f"    print(' '.join(m for m in {heavy!r} if m in sys.modules) or 'none')\n"
+            "checked = []\n"
+            "check_run = tools.preflight.check_run\n"
+            "def check(cfg):\n"
+            "    checked.append(forkserver._forkserver._forkserver_pid is not None)\n"
+            "    return check_run(cfg)\n"
+            "tools.preflight.check_run = check\n"
+            "def start(self, *a, **k):\n"
+            f"    print(' '.join(m for m in {heavy!r} if m in sys.modules) or 'none', checked)\n"
             "    raise Spawned\n"
-            "subprocess.Popen = popen\n"
+            "tools.node_process.NodeProcess.__init__ = start\n"
             "try:\n"
             f"    tools.cli.main(['run', '--transport', 'zenoh', '--out-dir', {str(tmp_path)!r}])\n"
             "except Spawned:\n"
             "    pass\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=ROOT).stdout
-    assert out.strip() == "none"
+    assert out.strip() == "none [True]"

@@ -16,12 +16,11 @@ A Python traceback means a bug.
 from __future__ import annotations
 
 import argparse
-import atexit
 import importlib
 import os
 import sys
 
-from tools.cli_common import EXIT_INTERRUPTED, EXIT_USER_ERROR, USER_ERRORS
+from tools.cli_common import EXIT_INTERRUPTED, EXIT_USER_ERROR, USER_ERRORS, exit_process
 
 #: Modules that contribute sub-commands, in the order shown by ``--help``.
 COMMAND_MODULES = (
@@ -70,25 +69,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
-    """The ``srpt`` program: :func:`main`, then the process's exit.
-
-    A process that opened a Zenoh session leaves without the interpreter's teardown: its
-    exit hooks and finalizers run (logs and files are flushed, as at a normal exit), then
-    ``os._exit``. Zenoh's Rust threads may still call into Python while the interpreter
-    finalizes; such a thread is then unwound by ``pthread_exit`` through Rust frames and
-    glibc aborts the whole process ("FATAL: exception not rethrown", exit −6), seen about
-    once in ten proxy exits after the vehicle's loss under load. Sessions are closed
-    explicitly before (the nodes' ``finally``), so nothing is lost."""
+    """The ``srpt`` program: :func:`main`, then the process's exit (in a process that
+    loaded Zenoh without the interpreter's teardown: :func:`tools.cli_common.exit_process`)."""
     rc = main()
     if "zenoh" not in sys.modules:
         sys.exit(rc)
-    atexit._run_exitfuncs()  # atexit hooks and weakref finalizers, as sys.exit would
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # closed or a broken pipe: nothing more to say
-            pass
-    os._exit(rc)
+    exit_process(rc)
 
 
 if __name__ == "__main__":

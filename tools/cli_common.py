@@ -6,8 +6,11 @@ Kept apart from the command modules so that they import it, not each other.
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
+import select
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -23,6 +26,24 @@ EXIT_INTERRUPTED = 130
 LAUNCHER_ENV = "SRPT_LAUNCHER_PID"
 """Set by ``srpt run`` (:mod:`tools.runner`) for its nodes to its pid: a node stops (as by
 SIGTERM) if its launcher goes."""
+
+
+def exit_process(rc: int) -> None:
+    """Leave a process that loaded Zenoh (:func:`tools.cli.entry`, a forked node of ``srpt
+    run``): its exit hooks and finalizers run, its output is flushed, then ``os._exit``.
+
+    Not the interpreter's teardown: Zenoh's Rust threads may still call into Python while
+    it finalizes; such a thread is then unwound by ``pthread_exit`` through Rust frames and
+    glibc aborts the whole process ("FATAL: exception not rethrown", exit −6), seen about
+    once in ten proxy exits after the vehicle's loss under load. Sessions are closed
+    explicitly before (the nodes' ``finally``), so nothing is lost."""
+    atexit._run_exitfuncs()  # atexit hooks and weakref finalizers, as sys.exit would
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or a broken pipe: nothing more to say
+            pass
+    os._exit(rc)
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
@@ -64,12 +85,19 @@ class StopSignals:
             self.signum = signum
         self.event.set()
 
-    def stop_with_parent(self, pid: int, period_s: float = 0.2) -> None:
-        """Stop (as by SIGTERM) when process ``pid``, this one's parent, has gone: a node
-        whose launcher was killed does not run on alone."""
+    def stop_with_launcher(self, pid: int, period_s: float = 0.2) -> None:
+        """Stop (as by SIGTERM) when process ``pid``, the ``srpt run`` that started this
+        node, has ended (killed too): a node whose launcher has gone does not run on alone.
+        (The launcher is not the node's parent: :mod:`tools.node_process`.)"""
+        try:
+            gone = os.pidfd_open(pid)  # readable once the process has ended
+        except ProcessLookupError:
+            self.stop(signal.SIGTERM)
+            return
+
         def watch():
-            while not self.event.wait(period_s):
-                if os.getppid() != pid:
+            while not self.event.is_set():
+                if select.select([gone], [], [], period_s)[0]:
                     self.stop(signal.SIGTERM)
 
         threading.Thread(target=watch, daemon=True, name="launcher-watch").start()

@@ -38,6 +38,7 @@ import platform
 import time
 
 from tools.cli_common import best_per_call_s
+from tools.node_process import ROLE_MODULES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -277,13 +278,11 @@ def bench_run(args: argparse.Namespace) -> int:
     return 0
 
 
-#: What ``srpt ROLE`` imports before its loop: the command line, then run_role's imports
-#: (tools/cmd_nodes.py) and the node's module (imported by tools.runner.make_*).
-_NODE_BASE = ("common.config", "common.runtime", "common.zenoh_transport", "tools.runner")
+#: What ``srpt ROLE`` imports before its loop (started on its own: ``srpt run`` forks its
+#: nodes with these imported, tools/node_process.py).
 STARTUP_IMPORTS = {"srpt --help": (),
-                   "netem": (*_NODE_BASE, "netem.presets", "netem.proxy"),
-                   "operator": (*_NODE_BASE, "operator_side.node"),
-                   "vehicle": (*_NODE_BASE, "vehicle_side.node")}
+                   **{role: (*ROLE_MODULES["base"], *ROLE_MODULES[role])
+                      for role in ("netem", "operator", "vehicle")}}
 STARTUP_BUILD = {"netem": "make_proxy", "operator": "make_operator",
                  "vehicle": "make_vehicle"}
 HEAVY = ("scipy", "scipy.stats", "scipy.optimize", "scipy.spatial", "casadi", "matplotlib",

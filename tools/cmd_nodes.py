@@ -67,7 +67,7 @@ def run_role(args: argparse.Namespace) -> int:
     with StopSignals() as signals:
         launcher = os.environ.get(LAUNCHER_ENV)
         if launcher:  # started by srpt run: stop with it
-            signals.stop_with_parent(int(launcher))
+            signals.stop_with_launcher(int(launcher))
         return _run_role(args, signals)
 
 

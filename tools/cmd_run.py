@@ -109,7 +109,6 @@ def _export_mcap(args: argparse.Namespace, run_dir: str) -> None:
 
 def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     from common.config import load_config
-    from tools import runner
 
     station = None
     if args.operator == "human":
@@ -118,12 +117,18 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
 
         require_wall_clock(args.clock)
         args.clock, station = "wall", station_config(args)
-        if station.port == 0:  # the page's address is printed before the station starts
-            station = dataclasses.replace(station, port=runner.free_port())
     cfg = load_config(args.config, args.overrides, mode=args.mode, delay=args.delay,
                       transport=args.transport, clock=args.clock, seed=args.seed,
                       noise_set=args.noise_set,
                       track=args.track, out_dir=args.out_dir)
+    if cfg.transport == "zenoh":  # the nodes' fork server imports beside what follows
+        from tools.node_process import start_server
+
+        start_server()
+    from tools import runner
+
+    if station is not None and station.port == 0:  # the page's address is printed first
+        station = dataclasses.replace(station, port=runner.free_port())
     if station is not None:
         if args.start_in < 0:
             raise ValueError(f"--start-in must be ≥ 0, got {args.start_in}")

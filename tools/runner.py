@@ -27,7 +27,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from datetime import datetime
@@ -38,6 +37,7 @@ import numpy as np
 
 from common import jsonio
 from common.config import RunConfig, to_toml
+from tools.node_process import node_command
 
 if TYPE_CHECKING:
     from common.track import Track
@@ -256,20 +256,16 @@ def _telemetry_recorder(cfg: RunConfig, run_dir: Path, transport):
     return TelemetryRecorder(run_dir, cfg.run_id, transport)
 
 
-def node_command(role: str, run_dir: Path) -> list[str]:
-    return [sys.executable, "-m", "tools.cli", role, "--config", str(run_dir / "config.toml"),
-            "--run-dir", str(run_dir)]
-
-
 def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
                   viz=None, telemetry_log: bool = False,
                   stop: threading.Event | None = None, keyring=None, station=None) -> bool:
     """The three nodes as separate processes talking over Zenoh on loopback.
 
-    The three start at once, none waits for another to be built: each opens its session
-    and waits for its peers (``zenoh.startup_timeout_s``). The vehicle loads its compiled
-    CasADi code from the cache, or compiles it on a first start on a fresh machine (seconds;
-    it is then inside the peers' start-up timeout).
+    The three are forked by a server that has imported their modules
+    (:mod:`tools.node_process`), started in :data:`ROLES` order; none waits for another to
+    be built: each opens its session and waits for its peers (``zenoh.startup_timeout_s``).
+    The vehicle loads its compiled CasADi code from the cache, or compiles it on a first
+    start on a fresh machine (seconds; it is then inside the peers' start-up timeout).
 
     Every node is watched (each in a process group of its own, so that a Ctrl-C reaches
     the launcher alone, which then stops them; a node stops by itself if the launcher
@@ -288,28 +284,25 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     the folder).
     """
     from common.auth import ENV_VAR
+    from tools.cli_common import LAUNCHER_ENV
+    from tools.node_process import NodeProcess
 
     timeout_s = timeout_s or 600.0
-    procs: dict[str, subprocess.Popen] = {}
-    from tools.cli_common import LAUNCHER_ENV
-
     keyring = keyring or run_keyring(cfg)
     env = {k: v for k, v in os.environ.items() if k != ENV_VAR}  # the viewer gets no key
     env.update(PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
+    commands = {role: node_command(role, run_dir) for role in ROLES}
+    if station is not None:
+        station.write(run_dir / "station.toml")
+        commands["operator"] = [*node_command("station", run_dir), "--station-config",
+                                str(run_dir / "station.toml")]
+    procs: dict[str, NodeProcess] = {}
     viz_proc = recorder = rec_transport = None
     grace_s = FAIL_GRACE_S  # how the nodes left running are stopped at the end
     try:
-        for role in ROLES:
-            cmd = node_command(role, run_dir)
-            if role == "operator" and station is not None:
-                station.write(run_dir / "station.toml")
-                cmd = [*node_command("station", run_dir), "--station-config",
-                       str(run_dir / "station.toml")]
-            with open(run_dir / f"{role}.stderr", "w") as err:
-                procs[role] = subprocess.Popen(cmd, stdout=err,
-                                               stderr=subprocess.STDOUT,
-                                               env=node_env(keyring, role, env),
-                                               process_group=0)
+        for role, cmd in commands.items():
+            procs[role] = NodeProcess(cmd[3:], run_dir / f"{role}.stderr",
+                                      node_env(keyring, role, env))
             if role == "netem" and telemetry_log:
                 from tools.viz_process import connectable, open_viewer_transport
 
@@ -337,7 +330,7 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
             rec_transport.close()
 
 
-def watch_nodes(procs: dict[str, subprocess.Popen], run_dir: Path, timeout_s: float,
+def watch_nodes(procs: dict, run_dir: Path, timeout_s: float,
                 stop: threading.Event | None = None) -> bool:
     """Wait until every node has ended (False) or ``stop`` is set (True); NodeFailed on
     the first node that fails, that does not end within :data:`END_WAIT_S` of another's
@@ -369,7 +362,7 @@ def watch_nodes(procs: dict[str, subprocess.Popen], run_dir: Path, timeout_s: fl
         time.sleep(POLL_S)
 
 
-def stop_nodes(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
+def stop_nodes(procs: dict, grace_s: float) -> None:
     """SIGTERM to every node still running, SIGKILL to those left after ``grace_s``."""
     running = [p for p in procs.values() if p.poll() is None]
     for p in running:
@@ -549,6 +542,10 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     """
     from tools.preflight import check_run
 
+    if cfg.transport == "zenoh":  # the nodes' fork server imports beside the checks below
+        from tools.node_process import start_server
+
+        start_server()
     track = check_run(cfg)
     keyring = run_keyring(cfg)  # a bad key file is an error before any folder or node
     cfg, run_dir = prepare_run(cfg)

@@ -1,0 +1,79 @@
+"""The node processes of ``srpt run``: forked by a fork server (tools/node_process.py)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from common.auth import ENV_VAR, Keyring
+from common.config import load_config, to_toml
+from common.zenoh_transport import ZenohConfig, ZenohTransport
+from tools import runner
+from tools.node_process import NodeProcess, node_command
+
+
+def _wait(cond, timeout_s: float, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < end, what
+        time.sleep(0.02)
+
+
+def test_a_forked_node_is_a_process_of_its_own(tmp_path, monkeypatch):
+    """The vehicle's command, forked: its name, process group, working directory and output
+    are its own; SIGTERM stops it as it stops an exec'd node (exit 130, said in its
+    output). It waits for a proxy that is not there (its connect endpoint is closed)."""
+    port = runner.free_port()
+    cfg = load_config(None, ['run_id="forked"', "zenoh.startup_timeout_s=60.0"])
+    (tmp_path / "config.toml").write_text(to_toml(cfg))
+    monkeypatch.chdir(tmp_path)
+    env = {**os.environ, ENV_VAR: Keyring.generate().dumps()}
+    cmd = [*node_command("vehicle", tmp_path), "--connect", f"tcp/127.0.0.1:{port}"]
+    out = tmp_path / "vehicle.stderr"
+    p = NodeProcess(cmd[3:], out, env)
+    try:
+        proc = Path(f"/proc/{p.pid}")
+        _wait(lambda: (proc / "comm").read_text() == "srpt-vehicle\n", 20, "no name")
+        assert os.getpgid(p.pid) == p.pid != os.getpgid(0)
+        assert (proc / "cwd").resolve() == tmp_path.resolve()
+        assert p.poll() is None
+        time.sleep(0.5)  # inside its wait for the proxy
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=20) == 130
+    finally:
+        p.kill()
+    assert "srpt vehicle: stopped by SIGTERM" in out.read_text()
+
+
+def test_a_node_killed_by_a_signal_reports_it(tmp_path):
+    """As ``Popen``: −N for a node that signal N ended."""
+    cfg = load_config(None, ['run_id="killed"'])
+    (tmp_path / "config.toml").write_text(to_toml(cfg))
+    port = runner.free_port()
+    env = {**os.environ, ENV_VAR: Keyring.generate().dumps()}
+    cmd = [*node_command("operator", tmp_path), "--connect", f"tcp/127.0.0.1:{port}"]
+    p = NodeProcess(cmd[3:], tmp_path / "operator.stderr", env)
+    p.kill()
+    assert p.wait(timeout=20) == -signal.SIGKILL
+    p.send_signal(signal.SIGTERM)  # an ended node: nothing is sent to a pid reused since
+
+
+@pytest.mark.slow
+def test_nodes_fork_safely_from_a_process_that_uses_zenoh(tmp_path):
+    """The launcher may have Zenoh sessions and their threads (a test, a notebook): the
+    nodes are forked by the server, not by it, and the lap is the in-process one."""
+    port = runner.free_port()
+    own = ZenohTransport(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        own.publish("srpt-test/busy", b"x")
+        sets = ["vehicle.s_end_m=30", f"out_dir={str(tmp_path)!r}"]
+        over = runner.run(load_config(None, sets, transport="zenoh"))
+        local = runner.run(load_config(None, sets, transport="inprocess"))
+    finally:
+        own.close()
+    assert over["completed"] and over["dy_max_m"] == local["dy_max_m"]
+    assert over["messages"] == local["messages"]
