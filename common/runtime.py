@@ -502,7 +502,8 @@ class PeerWatch:
     def __init__(self, transport: Transport, run_id: str, wake: threading.Condition,
                  on_change: Callable[[str, bool], None] | None = None,
                  beats: Beats | None = None):
-        self._keys: set[str] = set()
+        self._keys: dict[str, str] = {}  # liveliness key → its node
+        self._with_token: frozenset[str] = frozenset()  # the nodes with a token now
         self.wake = wake
         self.seen: set[str] = set()
         self.on_change = on_change
@@ -514,7 +515,11 @@ class PeerWatch:
 
     def _cb(self, key: str, alive: bool) -> None:
         with self.wake:
-            (self._keys.add if alive else self._keys.discard)(key)
+            if alive:
+                self._keys[key] = keys.alive_node(key)
+            else:
+                self._keys.pop(key, None)
+            self._with_token = frozenset(self._keys.values())
         self.refresh()
 
     def refresh(self) -> None:
@@ -522,7 +527,7 @@ class PeerWatch:
         heartbeats that stop are noticed here); report changes."""
         changes = []
         with self.wake:
-            names = {keys.alive_node(k) for k in self._keys} | set(self._state)
+            names = self._with_token | set(self._state)
             if self.beats is not None:
                 names |= set(self.beats.last)
             for node in names:
@@ -541,7 +546,7 @@ class PeerWatch:
     def alive(self, node: str) -> bool:
         if self.beats is not None and not self.beats.fresh(node):
             return False
-        return any(keys.alive_node(k) == node for k in self._keys)
+        return node in self._with_token
 
     def close(self) -> None:
         self._handle.close()
