@@ -64,7 +64,7 @@ def test_a_browser_on_another_host_drives_with_the_token(netns, tmp_path):
         "vehicle": (netns["vehicle"], runner.node_command("vehicle", run_dir)),
         "operator": (netns["operator"], [*runner.node_command("station", run_dir), "--host",
                                          "0.0.0.0", "--port", str(PAGE_PORT),  # noqa: S104
-                                         "--token", token])}
+                                         f"--token={token}"])}  # (it may start with "-")
     procs: dict[str, subprocess.Popen] = {}
     try:
         for role, (ns, cmd) in commands.items():

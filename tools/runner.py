@@ -37,7 +37,7 @@ import numpy as np
 
 from common import jsonio
 from common.config import RunConfig, to_toml
-from tools.node_process import node_command
+from tools.node_process import NodeProcess, node_command, start_server
 
 if TYPE_CHECKING:
     from common.track import Track
@@ -285,7 +285,6 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     """
     from common.auth import ENV_VAR
     from tools.cli_common import LAUNCHER_ENV
-    from tools.node_process import NodeProcess
 
     timeout_s = timeout_s or 600.0
     keyring = keyring or run_keyring(cfg)
@@ -543,8 +542,6 @@ def run(cfg: RunConfig, plant=None, viz=None, nmpc=None, telemetry_log: bool = F
     from tools.preflight import check_run
 
     if cfg.transport == "zenoh":  # the nodes' fork server imports beside the checks below
-        from tools.node_process import start_server
-
         start_server()
     track = check_run(cfg)
     keyring = run_keyring(cfg)  # a bad key file is an error before any folder or node
