@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -77,3 +79,20 @@ def test_nodes_fork_safely_from_a_process_that_uses_zenoh(tmp_path):
         own.close()
     assert over["completed"] and over["dy_max_m"] == local["dy_max_m"]
     assert over["messages"] == local["messages"]
+
+
+def test_the_fork_server_does_not_carry_the_run_keys(tmp_path):
+    """A launcher started with ``$SRPT_KEYS`` (every key of the run) starts its fork server
+    without them: the nodes, the proxy among them, are forked from it and would carry them
+    in their initial environment; each gets only its own part."""
+    code = ("import os, sys\n"
+            f"os.environ[{ENV_VAR!r}] = 'secret-keys'\n"
+            "from multiprocessing import forkserver\n"
+            "from tools.node_process import start_server\n"
+            "start_server()\n"
+            "pid = forkserver._forkserver._forkserver_pid\n"
+            "env = open(f'/proc/{pid}/environ', 'rb').read()\n"
+            f"print(b'secret-keys' in env, os.environ[{ENV_VAR!r}])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1]).stdout
+    assert out.split() == ["False", "secret-keys"]

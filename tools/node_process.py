@@ -55,9 +55,18 @@ def node_command(role: str, run_dir: Path) -> list[str]:
 
 def start_server() -> None:
     """Start the fork server if it is not running (it then imports the nodes' modules
-    beside whatever this process does next)."""
+    beside whatever this process does next). It starts without the run's keys in its
+    environment (``$SRPT_KEYS``), which every node would otherwise carry in its own
+    initial environment (``/proc/PID/environ``): a node gets only its part, passed to it."""
+    from common.auth import ENV_VAR
+
     _CONTEXT.set_forkserver_preload([m for mods in ROLE_MODULES.values() for m in mods])
-    forkserver.ensure_running()
+    keys = os.environ.pop(ENV_VAR, None)
+    try:
+        forkserver.ensure_running()
+    finally:
+        if keys is not None:
+            os.environ[ENV_VAR] = keys
 
 
 def _node_main(args: list[str], output: str, env: dict[str, str], cwd: str) -> None:
