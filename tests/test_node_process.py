@@ -96,3 +96,23 @@ def test_the_fork_server_does_not_carry_the_run_keys(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).resolve().parents[1]).stdout
     assert out.split() == ["False", "secret-keys"]
+
+
+def test_a_daemonic_process_is_told_why_it_cannot_start_nodes(tmp_path):
+    """A multiprocessing pool's worker (daemonic) may have no children: one line saying so
+    and what to do, not multiprocessing's bare assertion."""
+    code = ("import multiprocessing as mp\n"
+            "from tools.node_process import NodeProcess\n"
+            "def child(q):\n"
+            "    try:\n"
+            f"        NodeProcess(['netem', '--help'], {str(tmp_path / 'out')!r}, {{}})\n"
+            "    except RuntimeError as exc:\n"
+            "        q.put(str(exc))\n"
+            "ctx = mp.get_context('fork')\n"
+            "q = ctx.Queue()\n"
+            "p = ctx.Process(target=child, args=(q,), daemon=True)\n"
+            "p.start(); print(q.get(timeout=30)); p.join()\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1]).stdout
+    assert "cannot start its nodes from a daemonic process" in out
+    assert "--transport inprocess" in out

@@ -348,11 +348,12 @@ def test_threshold_and_selection_arithmetic():
 
 @pytest.mark.slow
 def test_zenoh_transport_gives_the_inprocess_results(tmp_path):
-    """--transport zenoh: each point as three processes over loopback; same numbers."""
+    """--transport zenoh: each point as three processes over loopback, from a worker of the
+    local cluster (which may start them: not a daemonic process); same numbers."""
     spec = parse_spec({"base": {"mode": "lad", "vehicle.s_end_m": 15.0},
                        "grid": {"uplink.delay.value_s": [0.08]}})
     a = sw.run_sweep(spec, tmp_path / "a", workers=0, progress=False)
-    b = sw.run_sweep(spec, tmp_path / "b", workers=0, transport="zenoh", progress=False)
+    b = sw.run_sweep(spec, tmp_path / "b", workers=1, transport="zenoh", progress=False)
     assert b[0]["status"] == "ok", b[0]["error"]
     assert b[0]["transport"] == "zenoh" and a[0]["transport"] == "inprocess"
     assert (Path(b[0]["run_dir"]) / "netem.stderr").exists()  # the proxy ran as a process

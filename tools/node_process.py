@@ -113,6 +113,12 @@ class NodeProcess:
     def __init__(self, args: list[str], output: Path, env: dict[str, str]):
         self.args = args
         """The node's command-line arguments after ``srpt`` (e.g. ``["vehicle", …]``)."""
+        if multiprocessing.current_process().daemon:
+            raise RuntimeError(
+                "srpt run over Zenoh cannot start its nodes from a daemonic process (a "
+                "multiprocessing pool's worker; a Dask worker unless distributed.worker.daemon "
+                "is false): run it with --transport inprocess there, or from a process that "
+                "may have children")
         start_server()
         self._process = _CONTEXT.Process(target=_node_main, name=f"srpt-{args[0]}",
                                          args=(args, str(output), env, os.getcwd()))

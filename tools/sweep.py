@@ -382,7 +382,9 @@ def make_local_cluster(workers: int | None = None):
     Its scheduler has ``allowed-failures = 0``: a worker death fails the task at once and
     :func:`run_sweep` retries it once itself; and ``worker-saturation = 1``: a worker holds
     only the point it runs (a death then fails that point alone, not one queued behind it;
-    points last seconds, so there is nothing to gain from queueing on the worker).
+    points last seconds, so there is nothing to gain from queueing on the worker). Its
+    workers are not daemonic processes, so that a point over Zenoh can start its nodes
+    (:mod:`tools.node_process`; a daemonic process may have no children).
     """
     import logging
 
@@ -392,7 +394,8 @@ def make_local_cluster(workers: int | None = None):
     n = workers or os.cpu_count() or 1
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,
                           "distributed.scheduler.worker-saturation": 1.0,
-                          "distributed.nanny.pre-spawn-environ": WORKER_ENVIRON}):
+                          "distributed.nanny.pre-spawn-environ": WORKER_ENVIRON,
+                          "distributed.worker.daemon": False}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                             dashboard_address=":0",  # any free port: no clash with another sweep
                             silence_logs=logging.ERROR)
