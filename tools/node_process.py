@@ -95,8 +95,8 @@ def _node_main(args: list[str], output: str, env: dict[str, str], cwd: str) -> N
         from tools import cli
 
         rc = cli.main(args)
-    except SystemExit as exc:
-        rc = exc.code if isinstance(exc.code, int) else 1
+    except SystemExit as exc:  # as the interpreter reads it: None is 0, a message is 1
+        rc = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
     except BaseException:  # noqa: BLE001 (a bug: its traceback in the node's output)
         import traceback
 
