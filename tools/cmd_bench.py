@@ -13,6 +13,10 @@ results — and in the tick loop alone, with the NMPC's solve times and the wall
 each numerical core. In-process the Python modules are imported before the timing; over
 Zenoh "overall" includes starting the three node processes.
 
+``srpt bench wall`` times the whole ``srpt run`` command (launch to exit, as a user types
+it) over Zenoh and in-process, alternately in a random order per round, and prints the
+medians, the ranges and the ratio (the renovation's three-process target, issue 12).
+
 ``srpt bench startup`` imports, in a fresh interpreter per try, what each node process
 (``srpt netem|operator|vehicle``) imports before its loop, and ``srpt --help``'s parser,
 then builds the role's node as the process does (track, compiled code from the cache; on
@@ -37,7 +41,7 @@ import json
 import platform
 import time
 
-from tools.cli_common import best_per_call_s
+from tools.cli_common import add_config_args, best_per_call_s
 from tools.node_process import ROLE_MODULES
 
 
@@ -67,6 +71,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="run folders (default: a temporary folder, removed afterwards)")
     br.add_argument("--json", action="store_true", help="print the figures as JSON")
     br.set_defaults(func=bench_run)
+    bw = bsub.add_parser("wall", help="wall time of the whole srpt run command, over Zenoh "
+                         "against in-process")
+    bw.add_argument("--rounds", type=int, default=5,
+                    help="rounds of one command per transport (default 5)")
+    bw.add_argument("--mode", default="srpt-actual", help="teleoperation mode (default "
+                    "srpt-actual)")
+    bw.add_argument("--delay", default="paper", help="link preset or file (default paper)")
+    bw.add_argument("--seed", type=int, default=1)
+    add_config_args(bw)
+    bw.add_argument("--json", action="store_true", help="print the figures as JSON")
+    bw.set_defaults(func=bench_wall)
     bs = bsub.add_parser("startup", help="import and build time of each node process "
                          "before its loop")
     bs.add_argument("--repeat", type=int, default=5,
@@ -275,6 +290,55 @@ def bench_run(args: argparse.Namespace) -> int:
         if "zenoh_vs_inprocess" in result:
             print(f"zenoh / inprocess: {result['zenoh_vs_inprocess']:.2f} overall, "
                   f"{result['zenoh_vs_inprocess_loop']:.2f} in the loop")
+    return 0
+
+
+def bench_wall(args: argparse.Namespace) -> int:
+    """``srpt run`` as a child process per transport and round, timed from launch to exit."""
+    import random
+    import shutil
+    import statistics
+    import subprocess
+    import sys
+    import tempfile
+
+    if args.rounds < 1:
+        raise ValueError(f"--rounds must be ≥ 1, got {args.rounds}")
+    out = tempfile.mkdtemp(prefix="srpt-bench-wall-")
+    cmd = [sys.executable, "-m", "tools.cli", "run", "--mode", args.mode, "--delay",
+           args.delay, "--seed", str(args.seed), "--out-dir", out,
+           *(["--config", str(args.config)] if args.config else []),
+           *(a for kv in args.overrides for a in ("--set", kv))]
+    times: dict[str, list[float]] = {"zenoh": [], "inprocess": []}
+    order = random.Random(0)  # the same orders on every machine
+    try:
+        for _ in range(args.rounds):
+            transports = list(times)
+            order.shuffle(transports)
+            for t in transports:
+                t0 = time.perf_counter()
+                p = subprocess.run([*cmd, "--transport", t], stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.PIPE, text=True)
+                times[t].append(time.perf_counter() - t0)
+                if p.returncode not in (0, 1):  # 1: the lap did not complete, still timed
+                    raise RuntimeError(f"srpt run --transport {t} exited with "
+                                       f"{p.returncode}: {p.stderr.strip()[-400:]}")
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    med = {t: statistics.median(v) for t, v in times.items()}
+    result = {"rounds": args.rounds, "wall_s": times, "median_s": med,
+              "zenoh_vs_inprocess": med["zenoh"] / med["inprocess"],
+              "per_round": [z / i for z, i in zip(times["zenoh"], times["inprocess"],
+                                                  strict=True)]}
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    for t, v in times.items():
+        print(f"{t:>9}: srpt run {med[t]:.2f} s median ({min(v):.2f}–{max(v):.2f} s, "
+              f"{len(v)} runs)")
+    per = result["per_round"]
+    print(f"zenoh / inprocess: {result['zenoh_vs_inprocess']:.2f} of the medians; per round "
+          f"{min(per):.2f}–{max(per):.2f} (median {statistics.median(per):.2f})")
     return 0
 
 
