@@ -15,7 +15,7 @@ from common.auth import ENV_VAR, Keyring
 from common.config import load_config, to_toml
 from common.zenoh_transport import ZenohConfig, ZenohTransport
 from tools import runner
-from tools.node_process import NodeProcess, node_command
+from tools.node_process import NodeProcess, node_args
 
 
 def _wait(cond, timeout_s: float, what: str) -> None:
@@ -34,9 +34,9 @@ def test_a_forked_node_is_a_process_of_its_own(tmp_path, monkeypatch):
     (tmp_path / "config.toml").write_text(to_toml(cfg))
     monkeypatch.chdir(tmp_path)
     env = {**os.environ, ENV_VAR: Keyring.generate().dumps()}
-    cmd = [*node_command("vehicle", tmp_path), "--connect", f"tcp/127.0.0.1:{port}"]
+    args = [*node_args("vehicle", tmp_path), "--connect", f"tcp/127.0.0.1:{port}"]
     out = tmp_path / "vehicle.stderr"
-    p = NodeProcess(cmd[3:], out, env)
+    p = NodeProcess(args, out, env)
     try:
         proc = Path(f"/proc/{p.pid}")
         _wait(lambda: (proc / "comm").read_text() == "srpt-vehicle\n", 20, "no name")
@@ -57,8 +57,8 @@ def test_a_node_killed_by_a_signal_reports_it(tmp_path):
     (tmp_path / "config.toml").write_text(to_toml(cfg))
     port = runner.free_port()
     env = {**os.environ, ENV_VAR: Keyring.generate().dumps()}
-    cmd = [*node_command("operator", tmp_path), "--connect", f"tcp/127.0.0.1:{port}"]
-    p = NodeProcess(cmd[3:], tmp_path / "operator.stderr", env)
+    args = [*node_args("operator", tmp_path), "--connect", f"tcp/127.0.0.1:{port}"]
+    p = NodeProcess(args, tmp_path / "operator.stderr", env)
     p.kill()
     assert p.wait(timeout=20) == -signal.SIGKILL
     p.send_signal(signal.SIGTERM)  # an ended node: nothing is sent to a pid reused since

@@ -46,11 +46,15 @@ _PR_SET_NAME = 15  # prctl(2)
 _CONTEXT = multiprocessing.get_context("forkserver")
 
 
+def node_args(role: str, run_dir: Path) -> list[str]:
+    """The ``srpt`` arguments of node ``role`` of the run in ``run_dir`` (what a forked
+    node runs: :class:`NodeProcess`)."""
+    return [role, "--config", str(run_dir / "config.toml"), "--run-dir", str(run_dir)]
+
+
 def node_command(role: str, run_dir: Path) -> list[str]:
-    """The command that runs node ``role`` of the run in ``run_dir`` on its own (what a
-    forked node runs: :class:`NodeProcess`)."""
-    return [sys.executable, "-m", "tools.cli", role, "--config", str(run_dir / "config.toml"),
-            "--run-dir", str(run_dir)]
+    """The command that runs node ``role`` of the run in ``run_dir`` on its own."""
+    return [sys.executable, "-m", "tools.cli", *node_args(role, run_dir)]
 
 
 def start_server() -> None:

@@ -37,7 +37,12 @@ import numpy as np
 
 from common import jsonio
 from common.config import RunConfig, to_toml
-from tools.node_process import NodeProcess, node_command, start_server
+from tools.node_process import (
+    NodeProcess,
+    node_args,
+    node_command,  # noqa: F401 (tools.runner.node_command, as before)
+    start_server,
+)
 
 if TYPE_CHECKING:
     from common.track import Track
@@ -290,17 +295,17 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
     keyring = keyring or run_keyring(cfg)
     env = {k: v for k, v in os.environ.items() if k != ENV_VAR}  # the viewer gets no key
     env.update(PYTHONUNBUFFERED="1", **{LAUNCHER_ENV: str(os.getpid())})
-    commands = {role: node_command(role, run_dir) for role in ROLES}
+    commands = {role: node_args(role, run_dir) for role in ROLES}
     if station is not None:
         station.write(run_dir / "station.toml")
-        commands["operator"] = [*node_command("station", run_dir), "--station-config",
+        commands["operator"] = [*node_args("station", run_dir), "--station-config",
                                 str(run_dir / "station.toml")]
     procs: dict[str, NodeProcess] = {}
     viz_proc = recorder = rec_transport = None
     grace_s = FAIL_GRACE_S  # how the nodes left running are stopped at the end
     try:
-        for role, cmd in commands.items():
-            procs[role] = NodeProcess(cmd[3:], run_dir / f"{role}.stderr",
+        for role, args in commands.items():
+            procs[role] = NodeProcess(args, run_dir / f"{role}.stderr",
                                       node_env(keyring, role, env))
             if role == "netem" and telemetry_log:
                 from tools.viz_process import connectable, open_viewer_transport
@@ -329,7 +334,7 @@ def run_processes(cfg: RunConfig, run_dir: Path, timeout_s: float | None = None,
             rec_transport.close()
 
 
-def watch_nodes(procs: dict, run_dir: Path, timeout_s: float,
+def watch_nodes(procs: dict[str, NodeProcess], run_dir: Path, timeout_s: float,
                 stop: threading.Event | None = None) -> bool:
     """Wait until every node has ended (False) or ``stop`` is set (True); NodeFailed on
     the first node that fails, that does not end within :data:`END_WAIT_S` of another's
@@ -361,7 +366,7 @@ def watch_nodes(procs: dict, run_dir: Path, timeout_s: float,
         time.sleep(POLL_S)
 
 
-def stop_nodes(procs: dict, grace_s: float) -> None:
+def stop_nodes(procs: dict[str, NodeProcess], grace_s: float) -> None:
     """SIGTERM to every node still running, SIGKILL to those left after ``grace_s``."""
     running = [p for p in procs.values() if p.poll() is None]
     for p in running:
