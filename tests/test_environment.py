@@ -10,18 +10,19 @@ import pytest
 from common.lookahead import LookaheadParams, lookahead_steer
 from common.metrics import region_table
 from common.track import Track
-from vehicle_side.environment import RoadEnvironment
+from vehicle_side.environment import RoadPlant
 from vehicle_side.params import VehicleParams
-from vehicle_side.plant import E, initial_state
+from vehicle_side.plant import E, Plant, initial_state, rate_input, target_input
 
 TRACK = Track.default()
+ROAD = RoadPlant(TRACK)
 
 
 def test_wheels_straddling_a_region_boundary_get_their_own_mu():
     p = VehicleParams()
     b = next(r for r in TRACK.regions if r.name == "B")
     x, y, h, _ = TRACK.pose_at(b.s_start_m)  # CG on the A/B boundary: front in B, rear in A
-    env, proj = RoadEnvironment(TRACK, p)(initial_state(6.0, float(x), float(y), float(h)))
+    env, proj = RoadPlant(TRACK, Plant(p)).environment(initial_state(6.0, float(x), float(y), float(h)))
     assert proj.region in ("A", "B")
     assert env[E.MU_FL] == env[E.MU_FR] == pytest.approx(0.7)
     assert env[E.MU_RL] == env[E.MU_RR] == pytest.approx(1.0)
@@ -30,7 +31,7 @@ def test_wheels_straddling_a_region_boundary_get_their_own_mu():
 def test_environment_wind_is_the_tracks():
     g = next(g for g in TRACK.gusts if g.region == "F")
     x, y, h, _ = TRACK.pose_at(g.s_center_m)
-    env, _ = RoadEnvironment(TRACK)(initial_state(6.0, float(x), float(y), float(h)))
+    env, _ = ROAD.environment(initial_state(6.0, float(x), float(y), float(h)))
     wx, wy = TRACK.wind_at(g.s_center_m)
     assert env[E.WIND_X] == pytest.approx(wx) and env[E.WIND_Y] == pytest.approx(wy)
     assert math.hypot(wx, wy) > 0.99 * 80 / 3.6
@@ -84,7 +85,7 @@ def test_environment_agrees_with_the_track_queries():
     from vehicle_side.plant import Geometry, S
 
     p = VehicleParams()
-    env_of = RoadEnvironment(TRACK, p)
+    env_of = ROAD.environment
     geo = Geometry.of(p)
     rng = np.random.default_rng(11)
     hint = None
@@ -104,6 +105,31 @@ def test_environment_agrees_with_the_track_queries():
         hint = proj.index
 
 
+def test_road_plant_step_is_the_plant_step_in_the_environment_under_it():
+    # one compiled call does what the environment lookup and Plant.step do one after the
+    # other, to the last bit, around the centre line and in both input modes
+    plant = Plant()
+    rng = np.random.default_rng(5)
+    hint = None
+    for s in np.sort(rng.uniform(0.0, TRACK.length_m, 60)):
+        x, y, h, _ = TRACK.pose_at(s)
+        state = initial_state(rng.uniform(0.0, 8.0), x + rng.normal(0, 1.0),
+                              y + rng.normal(0, 1.0), h + rng.normal(0, 0.3))
+        u = (rate_input(rng.normal(0, 0.3), rng.normal(0, 1.0)) if s < 200
+             else target_input(rng.normal(0, 0.1), rng.normal(0, 1.0)))
+        env, proj = ROAD.environment(state, hint)
+        x_next, y_out, proj_step = ROAD.step(state, u, hint)
+        x_ref, y_ref = plant.step(state, u, env)
+        assert proj_step == proj
+        np.testing.assert_array_equal(x_next, x_ref)
+        np.testing.assert_array_equal(y_out, y_ref)
+        hint = proj.index
+    # the returned arrays are copies: the next call does not overwrite them
+    a, _, _ = ROAD.step(state, u)
+    b, _, _ = ROAD.step(initial_state(6.0, 1.0, 0.0, 0.0), u)
+    assert not np.shares_memory(a, b) and not np.array_equal(a, b)
+
+
 def test_mu_and_wind_expressions_are_the_tracks_functions():
     import casadi as ca
 
@@ -120,7 +146,7 @@ def test_mu_and_wind_expressions_are_the_tracks_functions():
 
 
 def test_environment_returns_a_fresh_vector():
-    env_of = RoadEnvironment(TRACK)
+    env_of = ROAD.environment
     a, _ = env_of(initial_state(6.0, 1.0, 0.0, 0.0))
     b, _ = env_of(initial_state(6.0, 200.0, 40.0, 0.0))
     assert a is not b and not np.shares_memory(a, b)
@@ -129,7 +155,7 @@ def test_environment_returns_a_fresh_vector():
 
 
 def test_environment_rejects_a_non_finite_position_with_and_without_hint():
-    env_of = RoadEnvironment(TRACK)
+    env_of = ROAD.environment
     _, proj = env_of(initial_state(6.0, 1.0, 0.0, 0.0))
     for hint in (None, proj.index):
         with pytest.raises(ValueError, match="non-finite"):

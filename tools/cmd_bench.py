@@ -1,10 +1,12 @@
 """``srpt bench``: benchmarks, run on purpose (never by the tests).
 
-``srpt bench plant`` drives 60 s of simulated time at 1 kHz (10 RK4 steps of 1 ms per
-call, 100 Hz inputs) in one process and reports the realtime factor: simulated seconds
-per wall second. Side by side in the same run it measures the plant alone (compiled C),
-the plant with the track lookups a vehicle node needs (μ under each wheel, wind), and the
-plant through CasADi's interpreter, and prints their ratios.
+``srpt bench plant`` records 60 s of a drive along the track (the lane keeper at V_Ref;
+10 RK4 steps of 1 ms per call, 100 Hz inputs) and times the plant's step from each of its
+states, in one process, as a realtime factor: simulated seconds per wall second. Side by
+side in the same run it measures the plant alone (compiled C), the plant with the track
+lookups a vehicle node makes in the same compiled call (the CG's projection, μ under each
+wheel, wind: ``RoadPlant.step``), and the plant through CasADi's interpreter, and prints
+their ratios.
 
 ``srpt bench run`` drives one whole lap per transport on the virtual clock and prints its
 real-time factor overall — the wall time of ``tools.runner.run``: building the nodes
@@ -137,71 +139,84 @@ def bench_fuzz(args: argparse.Namespace) -> int:
     return 1 if out["exceptions"] else 0
 
 
-def _time_plant(plant, sim_seconds: float, env_of=None, repeat: int = 3) -> float:
-    """Best-of-``repeat`` wall time for ``sim_seconds`` of a constant-radius drive."""
+def _track_drive(road, sim_seconds: float) -> list[tuple]:
+    """``sim_seconds`` of a drive along the track from its start, one ``(x, u, env, hint)``
+    per plant step: the vehicle's lane keeper (:mod:`common.lookahead`) on the actual pose
+    and the speed hold at V_Ref, so that the lookups search near the hint as in a lap."""
     import numpy as np
 
     from common.config import VehicleNodeConfig
+    from common.lookahead import LookaheadParams, lookahead_steer
     from vehicle_side.actuator import SpeedHold
-    from vehicle_side.plant import S, initial_state, target_input, uniform_env
+    from vehicle_side.plant import S, initial_state, target_input
+    from vehicle_side.stack import side_slip_rad
 
-    V_REF_MPS = VehicleNodeConfig.speed_kph / 3.6  # noqa: N806
-    hold = SpeedHold()
-    n = int(round(sim_seconds / plant.dt_s))
-    best = float("inf")
+    v_ref = VehicleNodeConfig.speed_kph / 3.6
+    p = road.params
+    hold = SpeedHold(accel_min_mps2=p.accel_min_mps2, accel_max_mps2=p.accel_max_mps2)
+    keeper = LookaheadParams()
+    x0, y0, yaw0, _ = road.track.pose_at(0.0)
+    x = initial_state(v_ref, float(x0), float(y0), float(yaw0), p)
+    hint = lk_hint = None
+    drive = []
+    for _ in range(int(round(sim_seconds / road.plant.dt_s))):
+        xl = x.tolist()
+        steer, la = lookahead_steer(road.track, xl[S.X], xl[S.Y], xl[S.YAW], xl[S.U],
+                                    side_slip_rad(xl[S.U], xl[S.V]), keeper, lk_hint)
+        lk_hint = la.index
+        u = target_input(steer, hold.accel(xl[S.U], v_ref), p=p)
+        env, _ = road.environment(x, hint)
+        drive.append((x, u, env, hint))
+        x, _, proj = road.step(x, u, hint)
+        hint = proj.index
+    if not np.all(np.isfinite(x)):
+        raise FloatingPointError("plant state not finite during the benchmark")
+    return drive
+
+
+def _time_drives(steps, drive: list[tuple], repeat: int) -> list[float]:
+    """Best-of-``repeat`` wall time of each ``step(x, u, env, hint)`` over the drive's steps
+    (each from the recorded state: the calls are independent, as the plant is pure); the
+    steps take turns within each repetition, so that the machine's load hits them alike."""
+    best = [float("inf")] * len(steps)
     for _ in range(repeat):
-        x = initial_state(V_REF_MPS)
-        env, hint = uniform_env(1.0), None
-        t0 = time.perf_counter()
-        for _ in range(n):
-            if env_of is not None:
-                env, proj = env_of(x, hint)
-                hint = proj.index
-            x, _ = plant.step(x, target_input(0.05, hold.accel(x[S.U], V_REF_MPS)), env)
-        best = min(best, time.perf_counter() - t0)
-        if not np.all(np.isfinite(x)):
-            raise FloatingPointError("plant state not finite during the benchmark")
+        for i, step in enumerate(steps):
+            t0 = time.perf_counter()
+            for x, u, env, hint in drive:
+                step(x, u, env, hint)
+            best[i] = min(best[i], time.perf_counter() - t0)
     return best
-
-
-def _time_compiled_call(plant, calls: int, repeat: int = 3) -> float:
-    """Best-of-``repeat`` wall time per call of the compiled step alone (buffers already
-    filled with a drive's state), to split ``Plant.step`` into C and Python wrapper."""
-    from common.config import VehicleNodeConfig
-    from vehicle_side.plant import initial_state, target_input, uniform_env
-
-    V_REF_MPS = VehicleNodeConfig.speed_kph / 3.6  # noqa: N806
-    plant.step(initial_state(V_REF_MPS), target_input(0.05, 0.0), uniform_env(1.0))
-    return best_per_call_s(plant._fast._eval, calls, repeat)
 
 
 def bench_plant(args: argparse.Namespace) -> int:
     from common.track import Track
-    from vehicle_side.environment import RoadEnvironment
+    from vehicle_side.environment import RoadPlant
     from vehicle_side.plant import Plant
 
     if not args.sim_seconds > 0 or args.repeat < 1:
         raise ValueError("--sim-seconds must be positive and --repeat ≥ 1")
     compiled = Plant()
     interpreted = Plant(compile=False)
-    env_of = RoadEnvironment(Track.default(), compiled.params)
-    sim = args.sim_seconds
-    wall_plant = _time_plant(compiled, sim, repeat=args.repeat)
-    wall_env = _time_plant(compiled, sim, env_of=env_of, repeat=args.repeat)
-    calls = int(round(sim / compiled.dt_s))
-    c_call = _time_compiled_call(compiled, calls, repeat=args.repeat)
-    sim_interp = min(sim, 5.0)  # the interpreter is slow: a shorter stretch, scaled
-    wall_interp = _time_plant(interpreted, sim_interp, repeat=1) * sim / sim_interp
+    road = RoadPlant(Track.default(), compiled)
+    drive = _track_drive(road, args.sim_seconds)
+    sim = len(drive) * compiled.dt_s
+    wall_plant, wall_road = _time_drives([lambda x, u, env, hint: compiled.step(x, u, env),
+                                          lambda x, u, env, hint: road.step(x, u, hint)],
+                                         drive, args.repeat)
+    calls = len(drive)
+    few = drive[:max(1, int(round(5.0 / compiled.dt_s)))]  # the interpreter is slow: 5 s, scaled
+    wall_interp = (_time_drives([lambda x, u, env, hint: interpreted.step(x, u, env)], few,
+                                1)[0] * calls / len(few))
     result = {
-        "realtime_factor": sim / wall_env,
+        "realtime_factor": sim / wall_road,
         "realtime_factor_plant_only": sim / wall_plant,
         "realtime_factor_interpreted": sim / wall_interp,
         "compiled": compiled.compiled,
         "us_per_sim_ms_plant_only": 1e6 * wall_plant / (sim * 1000.0),
         "us_per_step_call": 1e6 * wall_plant / calls,
-        "us_per_compiled_call": 1e6 * c_call,
-        "us_per_env_lookup": 1e6 * (wall_env - wall_plant) / calls,
-        "track_lookup_share": (wall_env - wall_plant) / wall_env,
+        "us_per_road_step_call": 1e6 * wall_road / calls,
+        "us_per_env_lookup": 1e6 * (wall_road - wall_plant) / calls,
+        "track_lookups_vs_plant": (wall_road - wall_plant) / wall_plant,
         "speedup_compiled_vs_interpreted": wall_interp / wall_plant,
         "sim_seconds": sim,
         "step_ms": compiled.dt_s * 1000.0,
@@ -211,17 +226,16 @@ def bench_plant(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        print(f"plant + track lookups: {result['realtime_factor']:.0f}x real time "
-              f"({sim:g} s simulated at 1 kHz, {result['step_ms']:g} ms per call)")
+        print(f"plant on the road (RoadPlant.step): {result['realtime_factor']:.0f}x real time "
+              f"({sim:g} s along the track, {result['step_ms']:g} ms per call)")
         print(f"plant alone (compiled): {result['realtime_factor_plant_only']:.0f}x, "
               f"{result['us_per_sim_ms_plant_only']:.2f} us per simulated ms")
         print(f"plant alone (interpreted): {result['realtime_factor_interpreted']:.1f}x; "
               f"compiled is {result['speedup_compiled_vs_interpreted']:.0f}x faster")
-        print(f"track lookups take {100 * result['track_lookup_share']:.0f} % of the loop")
-        print(f"per {result['step_ms']:g} ms call: Plant.step {result['us_per_step_call']:.1f} us "
-              f"(compiled C alone {result['us_per_compiled_call']:.1f} us; the rest is the "
-              f"Python loop and wrapper), environment lookup "
-              f"{result['us_per_env_lookup']:.1f} us")
+        print(f"track lookups: {100 * result['track_lookups_vs_plant']:+.0f} % of the plant's "
+              f"time (RoadPlant.step {result['us_per_road_step_call']:.1f} us per call against "
+              f"Plant.step {result['us_per_step_call']:.1f} us, which stages the environment "
+              f"as a third input)")
     return 0
 
 

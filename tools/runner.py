@@ -52,8 +52,8 @@ WALL_START_S = 3.0
 WALL_FIELDS = ("wall_time_s", "realtime_factor", "loop_wall_time_s", "loop_realtime_factor",
                "nmpc", "compute_s", "clock_stats")
 """Summary fields that depend on the machine, not on the run (``nmpc`` holds solve times,
-``compute_s`` the wall seconds the vehicle spent in its numerical cores: plant, track
-lookups, EKF (sensors included), NMPC; ``clock_stats`` per node the wall clock's ticks
+``compute_s`` the wall seconds the vehicle spent in its numerical cores: plant (its step
+with the track lookups under it, one compiled call), EKF (sensors included), NMPC; ``clock_stats`` per node the wall clock's ticks
 that started late, ``{"overruns": n, "worst_late_ms": x}``)."""
 ROLES = ("netem", "vehicle", "operator")
 """The node processes of a run over Zenoh, in their start order."""

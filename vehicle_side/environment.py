@@ -7,8 +7,9 @@ wheel's offset along the track direction, exact on straights and within a few ce
 on the course's arcs (R ≥ 8 m), which is far below the region lengths.
 
 μ(s) and the gust profile w(s) are CasADi expressions of the track's data, compiled
-together with the CG's projection (:mod:`common.projection`) into one function: per tick
-Python stages the CG's position and the window rows and makes one call.
+together with the CG's projection (:mod:`common.projection`) and the plant's step into one
+function (:class:`RoadPlant`): per tick Python stages the state and the input and makes one
+call.
 :meth:`common.track.Track.mu_at` and :meth:`~common.track.Track.wind_at` are the same
 functions in numpy, for plots and checks.
 """
@@ -23,11 +24,11 @@ import numpy as np
 from common import projection
 from common.track import LOCAL_MAX_DIST_M, LOCAL_WINDOW, Locator, Projection, Track
 from vehicle_side.params import VehicleParams
-from vehicle_side.plant import Geometry, S
+from vehicle_side.plant import N_INPUTS, N_STATES, Geometry, Plant, S
 
-_XY_YAW = [int(S.X), int(S.Y), int(S.YAW)]
-_X, _Y, _YAW = _XY_YAW
-_YAW_AT = projection.N_PARAMS  # the yaw's entry in the parameter vector
+_X, _Y, _YAW = int(S.X), int(S.Y), int(S.YAW)
+ROAD_PARAMS = projection.N_PARAMS + N_STATES + N_INPUTS
+"""Length of :func:`road_step_function`'s parameter vector."""
 
 
 def mu_expr(track: Track, s):
@@ -73,25 +74,62 @@ def environment_function(track: Track, params: VehicleParams) -> ca.Function:
                        ["proj", "env"])
 
 
-class RoadEnvironment:
-    """Environment lookup for one car on one track; holds compiled code only, no state."""
+def road_step_function(track: Track, params: VehicleParams, step: ca.Function) -> ca.Function:
+    """MX Function ``p[ROAD_PARAMS] -> (proj[N_OUT], x_next, y, env[N_ENV])``: the plant's step
+    (``step`` of :func:`vehicle_side.plant.plant_functions`) in the environment of the state
+    it starts from, which holds over the step (SPEC §3).
 
-    def __init__(self, track: Track, params: VehicleParams | None = None):
+    ``p = (q_x, q_y, h, forced, x[N_STATES], u[N_INPUTS])``: the first four as in
+    :func:`common.projection.local_function` (q the CG's position, x's own X and Y), then the
+    plant's state and input. One compiled call per tick does the CG's projection, μ under
+    each wheel, the wind and the plant's RK4 steps; it calls ``step`` and the environment as
+    they are, so its numbers are theirs called one after the other.
+    """
+    n_p = projection.N_PARAMS
+    p = ca.MX.sym("p", ROAD_PARAMS)
+    x, u = p[n_p:n_p + N_STATES], p[n_p + N_STATES:]
+    proj, env = environment_function(track, params)(ca.vertcat(p[:n_p], x[_YAW]))
+    x_next, y = step(x, u, env)
+    return ca.Function("road_plant_step", [p], [proj, x_next, y, env], ["p"],
+                       ["proj", "x_next", "y", "env"])
+
+
+class RoadPlant:
+    """The plant driving on one track: the road under it looked up in the same compiled call
+    as its step (:func:`road_step_function`). Pure with respect to the state, as
+    :class:`~vehicle_side.plant.Plant`: holds compiled code and scratch buffers only.
+
+    ``plant``: whose parameters and step to use (its uncompiled ``step_function``).
+    """
+
+    def __init__(self, track: Track, plant: Plant | None = None):
         self.track = track
-        self._locate = Locator(track, environment_function(track, params or VehicleParams()))
-        self._yaw = self._locate.params  # its entry N_PARAMS is the CG's yaw
-        self._env = np.frombuffer(self._locate.outputs[1])
+        self.plant = plant or Plant()
+        self.params = self.plant.params
+        self._locate = Locator(track, road_step_function(track, self.params,
+                                                         self.plant.step_function))
+        staged = np.frombuffer(self._locate.params)  # the compiled code reads it in place
+        self._x_in = staged[projection.N_PARAMS:projection.N_PARAMS + N_STATES]
+        self._u_in = staged[projection.N_PARAMS + N_STATES:]
+        self._x_next, self._y, self._env = (np.frombuffer(o) for o in self._locate.outputs[1:])
 
-    def __call__(self, x: np.ndarray | list[float], hint: int | None = None
-                 ) -> tuple[np.ndarray, Projection]:
-        """Environment vector (layout :class:`~vehicle_side.plant.E`) and the CG's projection.
+    def step(self, x: np.ndarray, u: np.ndarray, hint: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray, Projection]:
+        """Advance ``x`` by the plant's step with input ``u`` on the road under the CG;
+        returns copies (x_next, y) and the CG's projection at ``x`` (the start of the step).
 
-        ``x``: the plant state, an array or the list of its floats. Pass the previous
-        projection's ``index`` as ``hint`` for a fast local search.
+        Pass the previous projection's ``index`` as ``hint`` for a fast local search.
         """
-        if type(x) is list:
-            px, py, self._yaw[_YAW_AT] = x[_X], x[_Y], x[_YAW]
-        else:
-            px, py, self._yaw[_YAW_AT] = x[_XY_YAW].tolist()
-        proj = self._locate(px, py, hint)
+        self._x_in[:] = x
+        self._u_in[:] = u
+        proj = self._locate(x[_X], x[_Y], hint)
+        return self._x_next.copy(), self._y.copy(), proj
+
+    def environment(self, x: np.ndarray | list[float], hint: int | None = None
+                    ) -> tuple[np.ndarray, Projection]:
+        """The environment vector (layout :class:`~vehicle_side.plant.E`) under ``x`` and the
+        CG's projection: what :meth:`step` drives on (the same call, with a zero input)."""
+        self._u_in[:] = 0.0
+        self._x_in[:] = x
+        proj = self._locate(x[_X], x[_Y], hint)
         return self._env.copy(), proj

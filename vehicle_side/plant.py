@@ -353,6 +353,8 @@ class Plant:
         self.n_substeps = n_substeps
         self.dt_s = n_substeps * PLANT_DT_S
         _, step = plant_functions(self.params, n_substeps)
+        self.step_function: ca.Function = step
+        """The step as a CasADi Function, before compiling (to compose it with other code)."""
         fun = (compile_cached(step, key=self.params.digest(), flags=FAST_FLAGS) if compile
                else step)
         self.compiled = fun is not step

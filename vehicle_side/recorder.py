@@ -69,8 +69,9 @@ class VehicleRecorder:
         self._line = ",".join(["%r"] * len(TRAJ_COLUMNS)) + "\r\n"  # the floats' repr
         self.nmpc_times: list[float] = []
         self.nmpc_fallbacks = self.nmpc_stops = self.bad_refs = self.ekf_resets = 0
-        self.compute_s = {"plant": 0.0, "track": 0.0, "ekf": 0.0}
-        """Wall time spent in the numerical cores during the run, s (NMPC: ``nmpc_times``)."""
+        self.compute_s = {"plant": 0.0, "ekf": 0.0}
+        """Wall time spent in the numerical cores during the run, s (NMPC: ``nmpc_times``;
+        ``plant``: its step with the road lookups, one compiled call)."""
 
     def record(self, t_us: int, before: StackState, after: StackState, est: Estimate,
                out: StepOutput, safe_stop: bool) -> tuple:
@@ -87,7 +88,6 @@ class VehicleRecorder:
         if len(rows) == self._block_values:
             self._flush()
         cost = self.compute_s
-        cost["track"] += out.track_s
         cost["plant"] += out.plant_s
         cost["ekf"] += out.ekf_s
         res = out.nmpc

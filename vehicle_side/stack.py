@@ -1,8 +1,8 @@
 """The vehicle stack: plant, sensors, EKF, NMPC and low-level control as one pure step.
 
 Split after do-mpc's model / estimator / controller / simulator: the *simulator* is the
-14-dof plant with the road under it (:class:`~vehicle_side.plant.Plant`,
-:class:`~vehicle_side.environment.RoadEnvironment`), the *estimator* the sensors and the
+14-dof plant with the road under it (:class:`~vehicle_side.environment.RoadPlant`: the
+plant's step and the track's μ and wind in one compiled call), the *estimator* the sensors and the
 EKF (srpt-ekf) or the actual state (srpt-actual, lad), the *controller* the NMPC (SRPT
 modes, 50 Hz) or the speed hold with the operator's steer target (lad), and below both the
 safe-stop lane keeper (:mod:`common.lookahead` on the car's own pose, standing for a
@@ -30,7 +30,7 @@ from common.track import Projection, Track
 from vehicle_side.actuator import SpeedHold
 from vehicle_side.ekf import EkfParams, EkfState, ekf_input, step_10ms
 from vehicle_side.ekf import X as EX
-from vehicle_side.environment import RoadEnvironment
+from vehicle_side.environment import RoadPlant
 from vehicle_side.nmpc import NMPC_RATE_HZ, NS, Nmpc, NmpcParams, NmpcResult, NmpcState
 from vehicle_side.params import VehicleParams
 from vehicle_side.plant import N_OUTPUTS, Plant, S, Y, initial_state, rate_input, target_input
@@ -161,10 +161,11 @@ class StepOutput(NamedTuple):
     ekf_reset: bool
     nmpc_stopped: bool
     """The NMPC asked for a stop this tick (a new streak of failures)."""
-    track_s: float
     plant_s: float
     ekf_s: float
-    """Wall time in the cores this tick, s (measurements only; they change nothing)."""
+    """Wall time in the cores this tick, s (measurements only; they change nothing): the
+    plant with the road lookups (:class:`~vehicle_side.environment.RoadPlant`), the sensors
+    and the EKF."""
 
 
 class VehicleStack:
@@ -184,7 +185,7 @@ class VehicleStack:
         self.track = track
         self.plant = plant or Plant()
         self.params: VehicleParams = self.plant.params
-        self.env_of = RoadEnvironment(track, self.params)
+        self.road = RoadPlant(track, self.plant)
         self.nmpc = nmpc if self.srpt else None
         if self.srpt and nmpc is None:
             raise ValueError("VehicleStack: the SRPT modes need an Nmpc")
@@ -253,9 +254,6 @@ class VehicleStack:
         ``est``: :meth:`estimate` of ``state``; ``command``: the newest uplink message;
         ``safe_stop``: the watchdog's decision; ``rng``: the sensors' generator (srpt-ekf).
         """
-        t0 = time.perf_counter()
-        env, proj = self.env_of(state.xl, state.hint)
-        t1 = time.perf_counter()
         if not math.isfinite(est.x_m + est.y_m + est.yaw_rad):  # one of them is not finite
             Pose2(est.x_m, est.y_m, est.yaw_rad)  # (or the sum overflowed): raises naming it
         history = state.history  # only the SRPT modes place references
@@ -316,7 +314,7 @@ class VehicleStack:
         u = (target_input(steer, accel, p=self.params) if ff is None
              else rate_input(steer, accel + ff))
         t2 = time.perf_counter()
-        x, y = self.plant.step(state.x, u, env)
+        x, y, proj = self.road.step(state.x, u, state.hint)
         t3 = time.perf_counter()
         xl, yl = x.tolist(), y.tolist()
         if not math.isfinite(sum(xl)):  # a NaN or an inf anywhere makes the sum one
@@ -343,7 +341,7 @@ class VehicleStack:
                                       proj.index, lk_hint, history,
                                       _new_tuple(SafetyState, (monitor, guard))))
         return new, _new_tuple(StepOutput, (proj, steer, accel, res, ref, tuple(events),
-                                            unplaceable, reset, stopped, t1 - t0, t3 - t2,
+                                            unplaceable, reset, stopped, t3 - t2,
                                             t4 - t3 if ekf is not None else 0.0))
 
     def reference(self, est: Estimate, command, history) -> tuple[float, float, float,
