@@ -22,7 +22,8 @@ def test_wheels_straddling_a_region_boundary_get_their_own_mu():
     p = VehicleParams()
     b = next(r for r in TRACK.regions if r.name == "B")
     x, y, h, _ = TRACK.pose_at(b.s_start_m)  # CG on the A/B boundary: front in B, rear in A
-    env, proj = RoadPlant(TRACK, Plant(p)).environment(initial_state(6.0, float(x), float(y), float(h)))
+    env, proj = RoadPlant(TRACK, Plant(p)).environment(
+        initial_state(6.0, float(x), float(y), float(h)))
     assert proj.region in ("A", "B")
     assert env[E.MU_FL] == env[E.MU_FR] == pytest.approx(0.7)
     assert env[E.MU_RL] == env[E.MU_RR] == pytest.approx(1.0)

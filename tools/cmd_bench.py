@@ -43,7 +43,7 @@ import json
 import platform
 import time
 
-from tools.cli_common import add_config_args, best_per_call_s
+from tools.cli_common import add_config_args
 from tools.node_process import ROLE_MODULES
 
 

@@ -53,8 +53,9 @@ WALL_FIELDS = ("wall_time_s", "realtime_factor", "loop_wall_time_s", "loop_realt
                "nmpc", "compute_s", "clock_stats")
 """Summary fields that depend on the machine, not on the run (``nmpc`` holds solve times,
 ``compute_s`` the wall seconds the vehicle spent in its numerical cores: plant (its step
-with the track lookups under it, one compiled call), EKF (sensors included), NMPC; ``clock_stats`` per node the wall clock's ticks
-that started late, ``{"overruns": n, "worst_late_ms": x}``)."""
+with the track lookups under it, one compiled call), EKF (sensors included), NMPC;
+``clock_stats`` per node the wall clock's ticks that started late,
+``{"overruns": n, "worst_late_ms": x}``)."""
 ROLES = ("netem", "vehicle", "operator")
 """The node processes of a run over Zenoh, in their start order."""
 POLL_S = 0.05
