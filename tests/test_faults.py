@@ -307,6 +307,44 @@ def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
     assert part["regions"]["A"]["dy_max_m"] is not None  # the lap so far, scored
 
 
+@pytest.mark.slow
+def test_a_killed_fork_server_ends_srpt_run_and_its_nodes(tmp_path):
+    """The fork server SIGKILLed mid-run (tools/node_process.py): the nodes, now orphans,
+    are seen, the run fails naming the cause, and the nodes are stopped (before, the
+    launcher read a node's "exit 255" and left it running until the launcher's own end)."""
+    cfg = load_config(None, [*LONG, "vehicle.max_time_s=60.0", 'run_id="orphans"'],
+                      mode="lad", clock="wall", delay="paper", transport="zenoh",
+                      out_dir=str(tmp_path))
+    run_dir = tmp_path / "orphans"
+    nodes: dict[str, int] = {}
+    killed: list[float] = []
+
+    def kill_server():
+        try:
+            wait_for(lambda: traj_time_s(run_dir) > 1.0, 60, "the vehicle did not start")
+        except AssertionError:
+            return
+        nodes.update(_node_pids(os.getpid()))
+        os.kill(_stat(nodes["vehicle"])[2], signal.SIGKILL)
+        killed.append(time.monotonic())
+
+    t = threading.Thread(target=kill_server, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(runner.NodeFailed, match="fork server that started the nodes died"):
+            runner.run(cfg)
+        after_s = time.monotonic() - killed[0]
+        wait_for(lambda: not any(map(_running, nodes.values())), 10, "nodes left running")
+    finally:
+        for pid in nodes.values():
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)
+    print(f"\n[figure] srpt run, fork server SIGKILLed: launcher done (nodes stopped) after "
+          f"{after_s:.2f} s")
+    assert set(nodes) == {"netem", "vehicle", "operator"} and after_s < 10
+    assert json.loads((run_dir / "summary.json").read_text())["failed"]["node"] in nodes
+
+
 # --- clean ends -----------------------------------------------------------------------------
 def _start_nodes(tmp_path, max_time_s: float):
     cfg = load_config(None, [*LONG, f"vehicle.max_time_s={max_time_s}"], mode="lad",

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from multiprocessing import forkserver
 from pathlib import Path
 
 import pytest
@@ -116,3 +117,40 @@ def test_a_daemonic_process_is_told_why_it_cannot_start_nodes(tmp_path):
                          check=True, cwd=Path(__file__).resolve().parents[1]).stdout
     assert "cannot start its nodes from a daemonic process" in out
     assert "--transport inprocess" in out
+
+
+def _parent(pid: int) -> int:
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return int(stat[stat.rindex(")") + 2:].split()[1])
+
+
+def test_an_orphaned_node_outliving_its_fork_server_is_still_watched_and_stopped(tmp_path):
+    """The fork server killed under a running node (by hand, by the OOM killer): the node
+    runs on, ``orphaned`` says so, it is still this node that SIGTERM reaches and ``wait``
+    waits for (its pidfd), and the next node comes from a new server."""
+    cfg = load_config(None, ['run_id="orphan"', "zenoh.startup_timeout_s=60.0"])
+    (tmp_path / "config.toml").write_text(to_toml(cfg))
+    env = {**os.environ, ENV_VAR: Keyring.generate().dumps()}
+    port = runner.free_port()
+    args = [*node_args("vehicle", tmp_path), "--connect", f"tcp/127.0.0.1:{port}"]
+    out = tmp_path / "vehicle.stderr"
+    p = NodeProcess(args, out, env)
+    try:
+        server = _parent(p.pid)
+        assert not p.orphaned
+        os.kill(server, signal.SIGKILL)
+        _wait(lambda: p.orphaned, 20, "the node was not seen orphaned")
+        assert p.poll() is None and p.returncode is None  # it runs on
+        with pytest.raises(subprocess.TimeoutExpired):
+            p.wait(timeout=0.2)
+        time.sleep(0.5)  # inside its wait for the proxy
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=20) == 255  # ended; its status went with the server
+        assert not Path(f"/proc/{p.pid}").exists() or _parent(p.pid) != server
+        p.send_signal(signal.SIGTERM)  # ended: nothing is sent (its pidfd is closed)
+    finally:
+        p.kill()
+    assert "srpt vehicle: stopped by SIGTERM" in out.read_text()
+    q = NodeProcess(["--help"], tmp_path / "help.out", env)
+    assert forkserver._forkserver._forkserver_pid != server
+    assert q.wait(timeout=30) == 0 and "usage: srpt" in (tmp_path / "help.out").read_text()

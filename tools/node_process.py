@@ -26,9 +26,11 @@ import ctypes
 import io
 import multiprocessing
 import os
+import select
 import signal
 import subprocess
 import sys
+import time
 from multiprocessing import forkserver
 from pathlib import Path
 
@@ -112,7 +114,13 @@ def _node_main(args: list[str], output: str, env: dict[str, str], cwd: str) -> N
 class NodeProcess:
     """One node forked by the server, started at once (the part of
     :class:`subprocess.Popen` the launcher uses: ``pid``, ``returncode``, ``poll``,
-    ``wait``, ``send_signal``, ``kill``)."""
+    ``wait``, ``send_signal``, ``kill``).
+
+    The node's exit status comes from the server, its parent. Should the server die first
+    (killed by hand or by the OOM killer), the node runs on: it is then ``orphaned``, its
+    ``returncode`` None until it ends (and 255 then: its status is lost with the server),
+    and a pidfd held from its start still signals and waits for this very process.
+    """
 
     def __init__(self, args: list[str], output: Path, env: dict[str, str]):
         self.args = args
@@ -128,24 +136,55 @@ class NodeProcess:
                                          args=(args, str(output), env, os.getcwd()))
         self._process.start()
         self.pid: int = self._process.pid
+        self._pidfd: int | None = os.pidfd_open(self.pid)  # readable once the node has ended
+        self._orphaned = False
+
+    def _ended(self, timeout: float | None = 0.0) -> bool:
+        """The node has ended (waiting up to ``timeout`` s); the pidfd is closed then."""
+        if self._pidfd is None:
+            return True
+        if not select.select([self._pidfd], [], [], timeout)[0]:
+            return False
+        os.close(self._pidfd)
+        self._pidfd = None
+        return True
+
+    @property
+    def orphaned(self) -> bool:
+        """The fork server died while the node was running (its exit status is lost)."""
+        self.poll()
+        return self._orphaned
 
     @property
     def returncode(self) -> int | None:
         """The exit code; −N if a signal N ended it; None while it runs."""
-        return self._process.exitcode
+        code = self._process.exitcode
+        if code is None:
+            return None
+        if not self._ended():  # the server gave up on it (255) but it runs: the server died
+            self._orphaned = True
+            return None
+        return code
 
     def poll(self) -> int | None:
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
-        self._process.join(timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        self._process.join(timeout)  # returns early if the server dies
+        if self._process.exitcode is not None:  # an orphan: its own end
+            self._ended(None if deadline is None else max(deadline - time.monotonic(), 0.0))
         if self.returncode is None:
             raise subprocess.TimeoutExpired(self.args, timeout)
         return self.returncode
 
     def send_signal(self, sig: int) -> None:
-        if self.returncode is None:  # not a pid that may have been reused
-            os.kill(self.pid, sig)
+        if self._pidfd is not None and not self._ended():  # this process, never a reused pid
+            signal.pidfd_send_signal(self._pidfd, sig)
 
     def kill(self) -> None:
         self.send_signal(signal.SIGKILL)
+
+    def __del__(self) -> None:
+        if getattr(self, "_pidfd", None) is not None:
+            os.close(self._pidfd)

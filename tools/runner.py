@@ -339,13 +339,17 @@ def watch_nodes(procs: dict[str, NodeProcess], run_dir: Path, timeout_s: float,
                 stop: threading.Event | None = None) -> bool:
     """Wait until every node has ended (False) or ``stop`` is set (True); NodeFailed on
     the first node that fails, that does not end within :data:`END_WAIT_S` of another's
-    end, or on a vehicle still running after ``timeout_s``."""
+    end, that the fork server left orphaned, or on a vehicle still running after
+    ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     first_end: tuple[str, float] | None = None
     while True:
         if stop is not None and stop.is_set():
             return True
         for role, p in procs.items():
+            if p.orphaned:
+                raise NodeFailed(role, f"the fork server that started the nodes died while "
+                                 f"the {role} ran (pid {p.pid}): the run is stopped")
             rc = p.poll()
             if rc is not None and rc != 0:
                 raise NodeFailed(role, f"{role} {exit_text(rc)}: "
