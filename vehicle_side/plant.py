@@ -343,8 +343,10 @@ class Plant:
 
     Pure with respect to the state: it is passed in and returned; the object holds only the
     compiled code and scratch buffers. Compiled C is cached on disk
-    (:func:`common.casadi_cache.compile_cached`); without a C compiler CasADi's
-    interpreter is used, with identical results to rounding.
+    (:func:`common.casadi_cache.compile_cached`) and loaded at the first :meth:`step` (a
+    vehicle steps :class:`~vehicle_side.environment.RoadPlant` instead, which compiles
+    ``step_function`` with the road); without a C compiler CasADi's interpreter is used,
+    with identical results to rounding.
     """
 
     def __init__(self, params: VehicleParams | None = None, n_substeps: int = 10,
@@ -355,14 +357,25 @@ class Plant:
         _, step = plant_functions(self.params, n_substeps)
         self.step_function: ca.Function = step
         """The step as a CasADi Function, before compiling (to compose it with other code)."""
-        fun = (compile_cached(step, key=self.params.digest(), flags=FAST_FLAGS) if compile
-               else step)
-        self.compiled = fun is not step
-        self._fast = FastFunction(fun)
+        self._compile = compile
+        self._fast: FastFunction | None = None
+
+    @property
+    def compiled(self) -> bool:
+        """The step runs as compiled C (False: through CasADi's interpreter)."""
+        return self._stepper().fun is not self.step_function
+
+    def _stepper(self) -> FastFunction:
+        if self._fast is None:
+            step = self.step_function
+            self._fast = FastFunction(
+                compile_cached(step, key=self.params.digest(), flags=FAST_FLAGS)
+                if self._compile else step)
+        return self._fast
 
     def step(self, x: np.ndarray, u: np.ndarray, env: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Advance the state by ``n_substeps`` ms; returns copies (x_next, y)."""
-        x_next, y = self._fast(x, u, env)
+        x_next, y = (self._fast or self._stepper())(x, u, env)
         return x_next.copy(), y.copy()
 
 
