@@ -136,7 +136,11 @@ class NodeProcess:
                                          args=(args, str(output), env, os.getcwd()))
         self._process.start()
         self.pid: int = self._process.pid
-        self._pidfd: int | None = os.pidfd_open(self.pid)  # readable once the node has ended
+        self._pidfd: int | None = None  # readable once the node has ended
+        try:
+            self._pidfd = os.pidfd_open(self.pid)
+        except ProcessLookupError:  # it has ended already (and been reaped by the server)
+            pass
         self._orphaned = False
 
     def _ended(self, timeout: float | None = 0.0) -> bool:
