@@ -54,7 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsub.required = True
     bp = bsub.add_parser("plant", help="realtime factor of the 14-dof plant")
     bp.add_argument("--sim-seconds", type=float, default=60.0,
-                    help="simulated time per measurement, s (default 60)")
+                    help="simulated time per measurement, s (default 60; at most one lap "
+                         "of the track, ~72 s)")
     bp.add_argument("--repeat", type=int, default=3,
                     help="repetitions; the best is reported (default 3)")
     bp.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -140,9 +141,10 @@ def bench_fuzz(args: argparse.Namespace) -> int:
 
 
 def _track_drive(road, sim_seconds: float) -> list[tuple]:
-    """``sim_seconds`` of a drive along the track from its start, one ``(x, u, env, hint)``
-    per plant step: the vehicle's lane keeper (:mod:`common.lookahead`) on the actual pose
-    and the speed hold at V_Ref, so that the lookups search near the hint as in a lap."""
+    """``sim_seconds`` of a drive along the track from its start (at most to its end), one
+    ``(x, u, env, hint)`` per plant step: the vehicle's lane keeper (:mod:`common.lookahead`)
+    on the actual pose and the speed hold at V_Ref, so that the lookups search near the hint
+    as in a lap (past the end every lookup would be a global search)."""
     import numpy as np
 
     from common.config import VehicleNodeConfig
@@ -169,6 +171,8 @@ def _track_drive(road, sim_seconds: float) -> list[tuple]:
         drive.append((x, u, env, hint))
         x, _, proj = road.step(x, u, hint)
         hint = proj.index
+        if proj.s_m >= road.track.length_m - 0.5:  # where a lap ends (vehicle.s_end_m)
+            break
     if not np.all(np.isfinite(x)):
         raise FloatingPointError("plant state not finite during the benchmark")
     return drive
