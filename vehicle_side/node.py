@@ -11,7 +11,7 @@ own the physics, :mod:`vehicle_side.stack`):
 3. publish the estimate and the actual pose (oracle) if due (30 Hz: the first tick at or
    after each 1/30 s);
 4. one :meth:`~vehicle_side.stack.VehicleStack.step`, recorded by
-   :class:`~vehicle_side.recorder.VehicleRecorder`; telemetry at its own rate.
+   :class:`~vehicle_side.recorder.VehicleRecorder` and its ``VehicleTelemetry``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from common.transport import Transport
 from vehicle_side import safety
 from vehicle_side.nmpc import Nmpc
 from vehicle_side.plant import Plant
-from vehicle_side.recorder import VehicleRecorder, ekf_values, nmpc_values, vehicle_values
+from vehicle_side.recorder import VehicleRecorder, VehicleTelemetry
 from vehicle_side.stack import TICK_US, VehicleStack
 from vehicle_side.watchdog import Watchdog
 
@@ -62,9 +62,7 @@ class VehicleNode(Node):
         self.max_time_us = int(1e6 * (self.vc.max_time_s
                                       or 3.0 * track.length_m / self.stack.v_ref + 10.0))
         self.state_period_us = 1e6 / self.vc.state_rate_hz
-        rate = self.vc.telemetry_rate_hz
-        self._telemetry_period_us = 1e6 / rate if rate > 0 else math.inf
-        self._telemetry_next = self._nmpc_telemetry_next = 0.0
+        self.telemetry_out = VehicleTelemetry(self.telemetry, self.vc.telemetry_rate_hz)
         self._tick_us = self._pub_k = self._newest_taken_us = self.last_valid_us = 0
         self.done = self.completed = self.off_course = self.safe_stop = False
         self.newest: Delivered | None = None
@@ -115,14 +113,7 @@ class VehicleNode(Node):
         for event in out.events:
             self.event(*event)
         row = self.recorder.record(t_us, before, self.state, est, out, self.safe_stop)
-        if out.nmpc is not None and t_us >= self._nmpc_telemetry_next:  # (the values are
-            self._nmpc_telemetry_next += self._telemetry_period_us  # built if listened to)
-            self.telemetry(t_us, "nmpc", lambda: nmpc_values(out.nmpc, out.ref))
-        if t_us >= self._telemetry_next:
-            self._telemetry_next += self._telemetry_period_us
-            self.telemetry(t_us, "vehicle", lambda: vehicle_values(row))
-            if self.state.ekf is not None:
-                self.telemetry(t_us, "ekf", lambda: ekf_values(self.state))
+        self.telemetry_out.tick(t_us, row, out, self.state)
         self._tick_us = t_us + TICK_US
         s, dy = out.proj.s_m, abs(out.proj.dy_m)
         off = self.vc.off_course_m > 0 and dy > self.vc.off_course_m

@@ -14,7 +14,9 @@ scores of the recorded lap come from :mod:`common.metrics` (:meth:`VehicleRecord
 from __future__ import annotations
 
 import csv
+import math
 from array import array
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -146,6 +148,29 @@ class VehicleRecorder:
             self._write(self._blocks)
         self._file.close()
         self._file = None
+
+
+class VehicleTelemetry:
+    """The vehicle's telemetry channels at ``rate_hz`` each (0: none), sent through
+    ``publish(t_us, channel, values)`` (:meth:`common.runtime.Node.telemetry`, which builds
+    the values only if someone listens): ``nmpc`` on ticks that solved, ``vehicle`` (the
+    tick's trajectory row) and, in srpt-ekf, ``ekf``."""
+
+    def __init__(self, publish: Callable, rate_hz: float):
+        self._publish = publish
+        self._period_us = 1e6 / rate_hz if rate_hz > 0 else math.inf
+        self._next_us = self._nmpc_next_us = 0.0
+
+    def tick(self, t_us: int, row: tuple, out: StepOutput, state: StackState) -> None:
+        """After the tick's step: ``row`` as recorded, ``state`` the stack's new state."""
+        if out.nmpc is not None and t_us >= self._nmpc_next_us:
+            self._nmpc_next_us += self._period_us
+            self._publish(t_us, "nmpc", lambda: nmpc_values(out.nmpc, out.ref))
+        if t_us >= self._next_us:
+            self._next_us += self._period_us
+            self._publish(t_us, "vehicle", lambda: vehicle_values(row))
+            if state.ekf is not None:
+                self._publish(t_us, "ekf", lambda: ekf_values(state))
 
 
 def vehicle_values(row: tuple) -> dict[str, float]:
