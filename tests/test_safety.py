@@ -27,7 +27,7 @@ from vehicle_side.safety import (
 )
 from vehicle_side.sensors import noise_set
 from vehicle_side.stack import TICK_US, VehicleStack
-from vehicle_side.watchdog import Watchdog
+from vehicle_side.watchdog import Watchdog, run_end
 
 V_REF = 22 / 3.6
 TICK_S = TICK_US / 1e6
@@ -154,6 +154,17 @@ def test_watchdog_holds_a_fault_for_the_rest_of_the_run():
     assert w.check(True, 2_000_000, 1_990_000, False, "ekf_diverged: x") == (True, None)
     assert w.check(True, 2_000_000, 1_990_000, False) == (False, ("resume", "uplink messages "
                                                                   "are back: resuming"))
+
+
+def test_run_end_completes_at_the_end_and_not_off_course():
+    assert run_end(100.0, 0.3, 437.5, 3.0, False, False) is None  # driving on
+    assert run_end(437.6, 0.3, 437.5, 3.0, False, False) == (True, False, None)
+    assert run_end(437.6, -3.2, 437.5, 3.0, False, False) == (
+        False, True, "off course: |dY| = 3.2 m at s = 437.6 m; run ended")
+    assert run_end(100.0, 5.0, 437.5, 0.0, False, False) is None  # off_course_m = 0: never
+    assert run_end(100.0, 0.3, 437.5, 3.0, True, False) == (False, False, None)  # time limit
+    assert run_end(100.0, 0.3, 437.5, 3.0, False, True) == (
+        False, False, "stopped after an estimator fault at s = 100.0 m; run ended")
 
 
 @pytest.mark.parametrize("key, value, match", [

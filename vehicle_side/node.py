@@ -34,7 +34,7 @@ from vehicle_side.nmpc import Nmpc
 from vehicle_side.plant import Plant
 from vehicle_side.recorder import VehicleRecorder, VehicleTelemetry
 from vehicle_side.stack import TICK_US, VehicleStack
-from vehicle_side.watchdog import Watchdog
+from vehicle_side.watchdog import Watchdog, run_end
 
 
 class VehicleNode(Node):
@@ -115,16 +115,14 @@ class VehicleNode(Node):
         row = self.recorder.record(t_us, before, self.state, est, out, self.safe_stop)
         self.telemetry_out.tick(t_us, row, out, self.state)
         self._tick_us = t_us + TICK_US
-        s, dy = out.proj.s_m, abs(out.proj.dy_m)
-        off = self.vc.off_course_m > 0 and dy > self.vc.off_course_m
-        held = fault and self.safe_stop and safety.stopped(self.state.safety.guard)
-        if s >= self.s_end or self._tick_us > self.max_time_us or off or held:
-            self.completed, self.done, self.off_course = s >= self.s_end and not off, True, off
-            if off:
-                self.event("info", f"off course: |dY| = {dy:.1f} m at s = {s:.1f} m; run ended")
-            elif held:
-                self.event("info", f"stopped after an estimator fault at s = {s:.1f} m; "
-                                   "run ended")
+        held = bool(fault) and self.safe_stop and safety.stopped(self.state.safety.guard)
+        end = run_end(out.proj.s_m, out.proj.dy_m, self.s_end, self.vc.off_course_m,
+                      self._tick_us > self.max_time_us, held)
+        if end is not None:
+            self.done = True
+            self.completed, self.off_course, text = end
+            if text:
+                self.event("info", text)
 
     def result(self) -> dict:
         """The vehicle's part of the run summary (the machine-dependent fields are those in

@@ -1,6 +1,7 @@
 """The vehicle's safety watchdog: stop in lane when the operator falls silent (SPEC, DESIGN
 principle 7) or the NMPC fails repeatedly, resume when both are fine again; stop for good
-on an estimator fault (:mod:`vehicle_side.safety`: a diverged EKF does not come back)."""
+on an estimator fault (:mod:`vehicle_side.safety`: a diverged EKF does not come back).
+:func:`run_end` decides when the vehicle's run is over."""
 
 from __future__ import annotations
 
@@ -32,3 +33,19 @@ class Watchdog:
         if not (silent or nmpc_stop) and safe_stop:
             return False, ("resume", "uplink messages are back: resuming")
         return safe_stop, None
+
+
+def run_end(s_m: float, dy_m: float, s_end_m: float, off_course_m: float, timed_out: bool,
+            held: bool) -> tuple[bool, bool, str | None] | None:
+    """After a tick at arc length ``s_m`` and cross-track error ``dy_m``: None while the run
+    goes on, else (completed, off course, the event's text or None). It ends at ``s_end_m``,
+    on ``timed_out``, farther than ``off_course_m`` from the line (0: never) or ``held``
+    (standing after an estimator fault)."""
+    dy = abs(dy_m)
+    off = off_course_m > 0 and dy > off_course_m
+    if not (s_m >= s_end_m or timed_out or off or held):
+        return None
+    text = (f"off course: |dY| = {dy:.1f} m at s = {s_m:.1f} m; run ended" if off
+            else f"stopped after an estimator fault at s = {s_m:.1f} m; run ended" if held
+            else None)
+    return s_m >= s_end_m and not off, off, text
