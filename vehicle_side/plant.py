@@ -362,7 +362,8 @@ class Plant:
 
     @property
     def compiled(self) -> bool:
-        """The step runs as compiled C (False: through CasADi's interpreter)."""
+        """The step runs as compiled C (False: through CasADi's interpreter); asking
+        compiles or loads it, as the first :meth:`step` does."""
         return self._stepper().fun is not self.step_function
 
     def _stepper(self) -> FastFunction:

@@ -2,8 +2,8 @@
 
 Split after do-mpc's model / estimator / controller / simulator: the *simulator* is the
 14-dof plant with the road under it (:class:`~vehicle_side.environment.RoadPlant`: the
-plant's step and the track's μ and wind in one compiled call), the *estimator* the sensors and the
-EKF (srpt-ekf) or the actual state (srpt-actual, lad), the *controller* the NMPC (SRPT
+plant's step and the track's μ and wind in one compiled call), the *estimator* the sensors
+and the EKF (srpt-ekf) or the actual state (srpt-actual, lad), the *controller* the NMPC (SRPT
 modes, 50 Hz) or the speed hold with the operator's steer target (lad), and below both the
 safe-stop lane keeper (:mod:`common.lookahead` on the car's own pose, standing for a
 lane-keeping camera). :meth:`VehicleStack.step` advances all of it by one 10 ms tick from
