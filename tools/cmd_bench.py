@@ -202,6 +202,7 @@ def bench_plant(args: argparse.Namespace) -> int:
     compiled = Plant()
     interpreted = Plant(compile=False)
     road = RoadPlant(Track.default(), compiled)
+    is_compiled = compiled.compiled  # (loads its compiled step before the timing)
     drive = _track_drive(road, args.sim_seconds)
     sim = len(drive) * compiled.dt_s
     wall_plant, wall_road = _time_drives([lambda x, u, env, hint: compiled.step(x, u, env),
@@ -215,7 +216,7 @@ def bench_plant(args: argparse.Namespace) -> int:
         "realtime_factor": sim / wall_road,
         "realtime_factor_plant_only": sim / wall_plant,
         "realtime_factor_interpreted": sim / wall_interp,
-        "compiled": compiled.compiled,
+        "compiled": is_compiled,
         "us_per_sim_ms_plant_only": 1e6 * wall_plant / (sim * 1000.0),
         "us_per_step_call": 1e6 * wall_plant / calls,
         "us_per_road_step_call": 1e6 * wall_road / calls,
