@@ -29,11 +29,13 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-DEFAULT_FLAGS = ("-O2", "-fPIC", "-shared")
-FAST_FLAGS = ("-O3", "-fno-math-errno", "-fno-semantic-interposition", "-fno-plt", "-fPIC",
-              "-shared")
+DEFAULT_FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared")
+FAST_FLAGS = ("-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-semantic-interposition",
+              "-fno-plt", "-fPIC", "-shared")
 """Flags that leave every floating-point operation as it is (no -ffast-math, no FMA
-contraction) and let the compiler inline CasADi's small helpers (``casadi_sq``,
+contraction: ``-ffp-contract=off``; x86-64's default target has no FMA, but GCC on aarch64
+and clang on FMA targets would otherwise fuse multiplies and adds, and differently where
+code is inlined) and let the compiler inline CasADi's small helpers (``casadi_sq``,
 ``casadi_fmax``: called through the PLT otherwise), call libm without PLT stubs, and
 inline sqrt (no errno to set: CasADi never reads it). Results are those of
 ``DEFAULT_FLAGS``; speed-ups in PERFORMANCE.md. A compiler that rejects them gets
