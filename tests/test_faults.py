@@ -272,6 +272,24 @@ def _running(pid: int) -> bool:
         return False
 
 
+def _kill_once_driving(run_dir: Path, pick) -> list[float]:
+    """Start a thread that SIGKILLs process ``pick(nodes)`` (``nodes``: this launcher's
+    node pids by role) once the vehicle of ``run_dir`` has driven 1 s; the returned list
+    gets the kill's time."""
+    killed: list[float] = []
+
+    def kill():
+        try:
+            wait_for(lambda: traj_time_s(run_dir) > 1.0, 60, "the vehicle did not start")
+        except AssertionError:
+            return
+        os.kill(pick(_node_pids(os.getpid())), signal.SIGKILL)
+        killed.append(time.monotonic())
+
+    threading.Thread(target=kill, daemon=True).start()
+    return killed
+
+
 @pytest.mark.slow
 def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
     """The proxy SIGKILLed mid-run: srpt run stops the others at once and still leaves a
@@ -280,18 +298,7 @@ def test_a_killed_node_ends_srpt_run_at_once(tmp_path):
                       mode="lad", clock="wall", delay="paper", transport="zenoh",
                       out_dir=str(tmp_path))
     run_dir = tmp_path / "killed"
-    killed: list[float] = []
-
-    def kill_proxy():
-        try:
-            wait_for(lambda: traj_time_s(run_dir) > 1.0, 60, "the vehicle did not start")
-        except AssertionError:
-            return
-        os.kill(_node_pids(os.getpid())["netem"], signal.SIGKILL)
-        killed.append(time.monotonic())
-
-    t = threading.Thread(target=kill_proxy, daemon=True)
-    t.start()
+    killed = _kill_once_driving(run_dir, lambda nodes: nodes["netem"])
     with pytest.raises(runner.NodeFailed, match="netem was killed by SIGKILL") as exc:
         runner.run(cfg)
     after_s = time.monotonic() - killed[0]
@@ -317,19 +324,12 @@ def test_a_killed_fork_server_ends_srpt_run_and_its_nodes(tmp_path):
                       out_dir=str(tmp_path))
     run_dir = tmp_path / "orphans"
     nodes: dict[str, int] = {}
-    killed: list[float] = []
 
-    def kill_server():
-        try:
-            wait_for(lambda: traj_time_s(run_dir) > 1.0, 60, "the vehicle did not start")
-        except AssertionError:
-            return
-        nodes.update(_node_pids(os.getpid()))
-        os.kill(_stat(nodes["vehicle"])[2], signal.SIGKILL)
-        killed.append(time.monotonic())
+    def server(found: dict[str, int]) -> int:
+        nodes.update(found)
+        return _stat(found["vehicle"])[2]  # the nodes' parent
 
-    t = threading.Thread(target=kill_server, daemon=True)
-    t.start()
+    killed = _kill_once_driving(run_dir, server)
     try:
         with pytest.raises(runner.NodeFailed, match="fork server that started the nodes died"):
             runner.run(cfg)
