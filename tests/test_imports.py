@@ -191,3 +191,38 @@ def test_the_launcher_starts_the_node_processes_before_heavy_imports(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=ROOT).stdout
     assert out.strip() == "none [True]"
+
+
+def test_the_command_table_names_what_each_module_registers():
+    """``tools.cli.COMMANDS`` (which module a command's parser comes from, so that a
+    command imports no other command's module) against what the modules register."""
+    import argparse
+    import importlib
+
+    from tools import cli
+
+    for command, module in cli.COMMANDS.items():
+        sub = argparse.ArgumentParser().add_subparsers()
+        importlib.import_module(module).register(sub)
+        assert command in sub.choices, (command, module)
+    whole = cli.build_parser()._subparsers._group_actions[0].choices
+    assert list(whole) == list(cli.COMMANDS)
+
+
+def test_a_command_imports_no_other_commands_module():
+    """``srpt vehicle …`` (a node's start) and ``srpt run`` build their own parser only;
+    ``srpt --help`` and an unknown command get the whole one."""
+    code = ("import sys, tools.cli\n"
+            "p = tools.cli.build_parser(sys.argv[1])\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.startswith('tools.cmd_'))))")
+    def loaded(command):
+        return subprocess.run([sys.executable, "-c", code, command], capture_output=True,
+                              text=True, check=True, cwd=ROOT).stdout.split()
+    assert loaded("vehicle") == ["tools.cmd_nodes"]
+    # srpt run has the station's options, which have the nodes' options
+    assert loaded("run") == ["tools.cmd_nodes", "tools.cmd_run", "tools.cmd_station"]
+    from tools import cli
+    assert loaded("--help") == sorted(set(cli.COMMANDS.values()))
+    out = subprocess.run([sys.executable, "-m", "tools.cli", "nonsense"], capture_output=True,
+                         text=True, cwd=ROOT)
+    assert out.returncode == 2 and "'run'" in out.stderr and "'export'" in out.stderr

@@ -463,11 +463,10 @@ def test_default_file_is_the_embedded_track():
 
 
 @pytest.fixture
-def cli(monkeypatch):
-    """tools.cli.main with only the track commands registered (the others are not needed)."""
+def cli():
+    """tools.cli.main (a track command registers the track commands alone)."""
     import tools.cli
 
-    monkeypatch.setattr(tools.cli, "COMMAND_MODULES", ("tools.cmd_track",))
     return tools.cli.main
 
 

@@ -22,38 +22,48 @@ import sys
 
 from tools.cli_common import EXIT_INTERRUPTED, EXIT_USER_ERROR, USER_ERRORS, exit_process
 
-#: Modules that contribute sub-commands, in the order shown by ``--help``.
-COMMAND_MODULES = (
-    "tools.cmd_run",
-    "tools.cmd_track",
-    "tools.cmd_nodes",
-    "tools.cmd_station",
-    "tools.cmd_certs",
-    "tools.cmd_keys",
-    "tools.cmd_tune",
-    "tools.cmd_bench",
-    "tools.cmd_viz",
-    "tools.cmd_report",
-    "tools.cmd_sweep",
-    "tools.cmd_experiment",
-    "tools.cmd_export",
-)
+COMMANDS = {
+    "run": "tools.cmd_run",
+    "track": "tools.cmd_track",
+    "vehicle": "tools.cmd_nodes",
+    "operator": "tools.cmd_nodes",
+    "netem": "tools.cmd_nodes",
+    "station": "tools.cmd_station",
+    "certs": "tools.cmd_certs",
+    "keys": "tools.cmd_keys",
+    "tune-q": "tools.cmd_tune",
+    "bench": "tools.cmd_bench",
+    "viz": "tools.cmd_viz",
+    "report": "tools.cmd_report",
+    "sweep": "tools.cmd_sweep",
+    "sweep-report": "tools.cmd_sweep",
+    "experiment": "tools.cmd_experiment",
+    "experiment-report": "tools.cmd_experiment",
+    "export": "tools.cmd_export",
+}
+"""Each sub-command and the module that registers it, in the order shown by ``--help``
+(a test checks that the modules register exactly these)."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``srpt`` parser; with a known ``command``, only that command's module registers
+    (a node process or ``srpt run`` starts without importing the other commands' modules;
+    help and errors for that command read as with the whole parser)."""
     parser = argparse.ArgumentParser(
         prog="srpt",
         description="SRPT vehicle-teleoperation emulator: plant, track, delays, controllers.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMAND_MODULES:
+    modules = [COMMANDS[command]] if command in COMMANDS else COMMANDS.values()
+    for name in dict.fromkeys(modules):
         importlib.import_module(name).register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
