@@ -27,6 +27,11 @@ yet. They send nothing before their peers' liveliness tokens are seen
 (:func:`common.runtime.run_node`), so the node is built while the link comes up."""
 
 
+CONNECT_POLL_S = 0.005
+"""How often :meth:`ZenohTransport.wait_connected` looks at the session's links (a node's
+start waits on it: a coarser poll would add its half on average)."""
+
+
 @dataclass(frozen=True)
 class ZenohConfig:
     """How a node's Zenoh session connects (the JSON5 it gets: :func:`session_json5`)."""
@@ -128,6 +133,7 @@ class ZenohTransport(Transport):
 
     def __init__(self, config: ZenohConfig):
         self.config = config
+        self._opened = time.monotonic()
         try:
             self.session = zenoh.open(config.to_zenoh())
         except zenoh.ZError as exc:  # name the endpoint: the Rust message often does not
@@ -145,11 +151,12 @@ class ZenohTransport(Transport):
 
     def wait_connected(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
         """Wait until the session reaches one of its ``connect`` endpoints (Zenoh retries
-        them in the background); at once without any. ConnectionError naming them after
-        ``timeout_s``; False if ``stop`` was set meanwhile."""
+        them in the background from the session's open); at once without any.
+        ConnectionError naming them ``timeout_s`` after the open; False if ``stop`` was
+        set meanwhile."""
         if not self.config.connect:
             return True
-        deadline = time.monotonic() + timeout_s
+        deadline = self._opened + timeout_s
         while not self.connected():
             if stop is not None and stop.is_set():
                 return False
@@ -157,7 +164,7 @@ class ZenohTransport(Transport):
                 eps = ", ".join(self.config.connect)
                 raise ConnectionError(f"nothing answered at {eps} in {timeout_s:g} s "
                                       "(is the proxy running and listening there?)")
-            time.sleep(0.05)
+            time.sleep(CONNECT_POLL_S)
         return True
 
     def _publisher(self, key: str) -> _Publisher | None:

@@ -97,9 +97,9 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
     timeout_s = cfg.zenoh.startup_timeout_s  # to reach the proxy, then for the peers
     transport = ZenohTransport(ZenohConfig.for_role(cfg.zenoh, role, cfg.run_id))
     try:
-        if not transport.wait_connected(timeout_s, signals.event):
-            return _interrupted(args.role, signals, run_dir)
         if args.role == "netem":
+            if not transport.wait_connected(timeout_s, signals.event):
+                return _interrupted(args.role, signals, run_dir)
             return _run_proxy(cfg, transport, run_dir, signals, keyring)
         return _run_node(args.role, cfg, transport, run_dir, timeout_s, signals, keyring,
                          track, getattr(args, "make_node", None))  # srpt station's own
@@ -171,13 +171,17 @@ def _run_proxy(cfg, transport, run_dir: Path, signals: StopSignals, keyring) -> 
 def _run_node(role: str, cfg, transport, run_dir: Path, timeout_s: float,
               signals: StopSignals, keyring, track=None, make=None) -> int:
     """The vehicle or the operator (on ``track``, None: the run's) until its end or a
-    signal; ``make``: the node's factory instead of the role's (``srpt station``)."""
+    signal; ``make``: the node's factory instead of the role's (``srpt station``). The
+    node is built while its session's link comes up (it sends nothing before
+    :func:`common.runtime.run_node` starts it)."""
     from common.runtime import run_node
     from tools import runner
 
     make = make or (runner.make_vehicle if role == "vehicle" else runner.make_operator)
     node = make(cfg, transport, run_dir, keyring, track=track)
     try:
+        if not transport.wait_connected(timeout_s, signals.event):
+            return _interrupted(role, signals, run_dir)
         run_node(node, timeout_s, signals.event)  # (a stop mid-run still calls finish())
         interrupted = signals.signum is not None and node.next_tick_us() is not None
         if interrupted:  # the result so far, for srpt run's partial summary
