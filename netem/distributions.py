@@ -15,7 +15,10 @@ eq. 3.2 (GEV CDF) and eq. 3.4 (its quantile). The normal quantile is Python's
 from __future__ import annotations
 
 import math
+import sys
 from statistics import NormalDist
+
+_LOG_MAX = math.log(sys.float_info.max)  # exp(x) overflows above it (≈ 709.78)
 
 
 class Gev:
@@ -38,9 +41,8 @@ class Gev:
         if x >= hi:
             return 1.0
         z = (x - self.loc) / self.scale
-        if self.xi == 0.0:
-            return math.exp(-math.exp(-z))
-        return math.exp(-math.exp(-math.log1p(self.xi * z) / self.xi))
+        a = -z if self.xi == 0.0 else -math.log1p(self.xi * z) / self.xi
+        return 0.0 if a > _LOG_MAX else math.exp(-math.exp(a))  # far below μ: 0, no overflow
 
     def ppf(self, q: float) -> float:
         """μ + σ((−ln q)^(−ξ) − 1)/ξ; μ − σ ln(−ln q) at ξ = 0 (Coles eq. 3.4)."""
@@ -103,6 +105,5 @@ class Pareto:
         return 0.0 if y <= 1.0 else -math.expm1(-self.b * math.log(y))
 
     def ppf(self, q: float) -> float:
-        if q >= 1.0:
-            return math.inf
-        return self.loc + self.scale * math.exp(-math.log1p(-q) / self.b)
+        e = -math.log1p(-q) / self.b if q < 1.0 else math.inf
+        return math.inf if e > _LOG_MAX else self.loc + self.scale * math.exp(e)

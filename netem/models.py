@@ -40,15 +40,21 @@ config file; :func:`netem.presets.link_pair_config` passes it) or, without one, 
 to the working directory. The resolved absolute path is stored in the config, so
 ``to_dict()`` records the file actually used. A missing file raises FileNotFoundError.
 
-Order of random draws per message (fixed; every message makes all its draws, lost or not,
-so changing the loss model does not shift the delay stream of the other messages)
------------------------------------------------------------------------------------------
-1. loss: ``bernoulli`` one uniform; ``gilbert_elliott`` two, first the state transition
-   (the chain starts in Good and is advanced once per message), then the loss in the new
-   state; ``none`` none.
-2. delay: ``constant`` and ``trace`` none; the others one uniform per try.
-3. reorder: one uniform if reorder.prob > 0.
-4. duplicate: one uniform if duplicate.prob > 0.
+Random draws: one stream per impairment
+---------------------------------------
+The delay draws come from the generator the caller passes; loss, reorder and duplicate each
+from a child of it (``rng.spawn(3)``, in that order: spawning leaves the parent's stream
+where it is). Every message makes its draws in each stream, lost or not, so changing one
+impairment — its model or its parameters — moves no other impairment's draws: the same
+seed gives the same delays with or without loss, and the same losses whatever the delay
+model (common random numbers across link presets and sweep points).
+
+* loss: ``bernoulli`` one uniform; ``gilbert_elliott`` two, first the state transition
+  (the chain starts in Good and is advanced once per message), then the loss in the new
+  state; ``none`` none.
+* delay: ``constant`` and ``trace`` none; the others one uniform per try.
+* reorder: one uniform if reorder.prob > 0.
+* duplicate: one uniform if duplicate.prob > 0.
 
 Then, without randomness: the FIFO bottleneck (if rate.bytes_per_s > 0) drops the message
 when its backlog plus the message exceeds queue_limit_bytes, else the message departs at
@@ -110,11 +116,12 @@ LOSS_MODELS = tuple(_LOSS_PARAMS)
 
 @contextmanager
 def _prefix(name: str) -> Iterator[None]:
-    """Re-raise a ValueError with ``name.`` in front, so messages name the full field."""
+    """Re-raise a ValueError (or a missing trace's FileNotFoundError) with ``name.`` in
+    front, so messages name the full field."""
     try:
         yield
-    except ValueError as exc:
-        raise ValueError(f"{name}.{exc}" if name else str(exc)) from exc
+    except (ValueError, FileNotFoundError) as exc:
+        raise type(exc)(f"{name}.{exc}" if name else str(exc)) from exc
 
 
 def _as_dict(d: Any, where: str) -> dict[str, Any]:
@@ -164,6 +171,9 @@ def _from_dict(cls: type, d: Any, kind: str = "", table: dict | None = None) -> 
     for k in d:
         if k not in names:
             raise ValueError(f"{k} is not {what} (expected one of {names})")
+    missing = sorted(table[model][1] - d.keys()) if table is not None and model in table else []
+    if missing:  # also one with a default (constant's value_s)
+        raise ValueError(f"{missing[0]} is required by the {kind} model {model!r}")
     return cls(**d)
 
 
@@ -237,8 +247,10 @@ class DelayConfig:
             _check(isinstance(self.path, str | Path) and str(self.path) != "", "path",
                    "a file path", self.path)
             object.__setattr__(self, "path", str(self.path))
-            _check(isinstance(self.column, str) and self.column.endswith(("_ms", "_s")),
-                   "column", "a column name ending in _ms or _s", self.column)
+            _check(isinstance(self.column, str) and self.column.endswith(("_ms", "_s"))
+                   and self.column != "t_send_s", "column",
+                   "a column name ending in _ms or _s (not the time axis t_send_s)",
+                   self.column)
             _check(0 < self.one_way_fraction <= 1, "one_way_fraction", "in (0, 1]",
                    self.one_way_fraction)
             _check(self.scale > 0, "scale", "> 0", self.scale)
@@ -267,7 +279,10 @@ class DelayConfig:
         """Build from a TOML table; a trace path is resolved (see module docstring)."""
         d = _as_dict(d, "DelayConfig.from_dict argument")
         if d.get("model") == "trace" and isinstance(d.get("path"), str | Path):
-            d["path"] = str(resolve_trace_path(d["path"], base_dir))
+            try:
+                d["path"] = str(resolve_trace_path(d["path"], base_dir))
+            except FileNotFoundError as exc:
+                raise FileNotFoundError(f"path: {exc}") from None
         cfg = _from_dict(cls, d, "delay", _DELAY_PARAMS)
         if cfg.model == "trace":  # read it once now to fail at configuration time, naming the field
             _Trace(cfg)
@@ -347,8 +362,14 @@ class DuplicateConfig:
 
 @dataclass(frozen=True)
 class ReorderConfig(DuplicateConfig):
-    """With probability ``prob`` the message is held ``extra_delay_s`` (s) longer, so that
-    later messages may overtake it."""
+    """With probability ``prob`` the message is held ``extra_delay_s`` (s, > 0 when prob >
+    0: held for nothing, nothing could overtake it) longer, so that later messages may
+    overtake it."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check(self.prob == 0 or self.extra_delay_s > 0, "extra_delay_s",
+               "> 0 when prob > 0", self.extra_delay_s)
 
 
 @dataclass(frozen=True)
@@ -494,12 +515,13 @@ class _Trace:
 
 
 class LinkModel:
-    """Seeded model of one link direction; see the module docstring for the draw order.
+    """Seeded model of one link direction; its random streams as the module docstring says.
 
     Parameters
     ----------
     cfg : the link configuration.
-    rng : the generator every random draw comes from (owned by the caller).
+    rng : the generator of the delay draws (owned by the caller); the other impairments
+        draw from three children spawned from it (module docstring).
 
     Attributes
     ----------
@@ -514,6 +536,7 @@ class LinkModel:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         self.cfg, self._rng = cfg, rng
+        self._loss_rng, self._reorder_rng, self._duplicate_rng = rng.spawn(3)
         kind = {"constant": _Constant, "trace": _Trace}.get(cfg.delay.model, _Truncated)
         self._delay = kind(cfg.delay)
         self.min_delay_s: float = self._delay.min_s
@@ -523,8 +546,8 @@ class LinkModel:
             ("sent", "delivered", "dropped_loss", "dropped_queue", "duplicated", "reordered"), 0)
         self._delays_s: list[float] = []
 
-    def _lost(self, rng: np.random.Generator) -> bool:
-        loss = self.cfg.loss
+    def _lost(self) -> bool:
+        loss, rng = self.cfg.loss, self._loss_rng
         if loss.model == "none":
             return False
         if loss.model == "bernoulli":
@@ -543,11 +566,12 @@ class LinkModel:
             raise ValueError(f"t_send_s must be finite, got {t_send_s!r}")
         if size_bytes < 0:
             raise ValueError(f"size_bytes must be >= 0, got {size_bytes!r}")
-        cfg, rng, n = self.cfg, self._rng, self._counts
-        lost = self._lost(rng)  # draw order: loss, delay, reorder, duplicate
-        delay_s = self._delay.sample(t_send_s, rng)
-        reordered = cfg.reorder.prob > 0 and rng.random() < cfg.reorder.prob
-        duplicated = cfg.duplicate.prob > 0 and rng.random() < cfg.duplicate.prob
+        cfg, n = self.cfg, self._counts
+        lost = self._lost()  # each from its own stream (module docstring)
+        delay_s = self._delay.sample(t_send_s, self._rng)
+        reordered = cfg.reorder.prob > 0 and self._reorder_rng.random() < cfg.reorder.prob
+        duplicated = (cfg.duplicate.prob > 0
+                      and self._duplicate_rng.random() < cfg.duplicate.prob)
         n["sent"] += 1
         rate = cfg.rate.bytes_per_s
         if rate > 0:

@@ -82,8 +82,8 @@ def load_link_pair(path: str | Path) -> tuple[LinkConfig, LinkConfig]:
     d = read_toml(path, "link config")
     try:
         return link_pair_from_dict(d, base_dir=path.parent)
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from exc
+    except (ValueError, FileNotFoundError) as exc:  # a missing trace names its field too
+        raise type(exc)(f"{path}: {exc}") from exc
 
 
 def link_pair_config(spec: str | Path | Mapping[str, Any], base_dir: str | Path | None = None

@@ -144,18 +144,52 @@ def test_link_model_imports_no_scipy():
     assert out.strip() == "False"
 
 
-def test_documented_draw_order_loss_delay_reorder_duplicate():
+def test_documented_draw_streams_delay_then_loss_reorder_duplicate_children():
     cfg = link({"model": "uniform", "low_s": 0.01, "high_s": 0.02},
                loss=LossConfig(model="bernoulli", p=0.3),
                reorder=ReorderConfig(prob=0.5, extra_delay_s=0.1),
                duplicate=DuplicateConfig(prob=0.5, extra_delay_s=0.05))
     m = LinkModel(cfg, np.random.default_rng(11))
-    ref = np.random.default_rng(11)
-    for i in range(500):
-        u_loss, u_delay, u_reorder, u_dup = ref.random(4)  # lost messages draw all four too
+    delay = np.random.default_rng(11)
+    loss, reorder, dup = delay.spawn(3)
+    for i in range(500):  # a lost message draws in every stream too
+        u_loss, u_delay, u_reorder, u_dup = (g.random() for g in (loss, delay, reorder, dup))
         d = 0.01 + 0.01 * u_delay + (0.1 if u_reorder < 0.5 else 0.0)
         expect = [] if u_loss < 0.3 else [d] + ([d + 0.05] if u_dup < 0.5 else [])
         np.testing.assert_allclose(m.transmit(i / 30, 200), expect, rtol=1e-13)
+
+
+GEV_DELAY = {"model": "gev", "shape": 0.29, "loc_s": 0.2, "scale_s": 0.009, "low_s": 0.169,
+             "high_s": 0.3}
+
+
+def _pattern(cfg: LinkConfig, n: int = 400, seed: int = 3) -> tuple[list[float], str]:
+    """(the first copy's delay of each delivered message, lost/kept per message)."""
+    m = LinkModel(cfg, np.random.default_rng(seed))
+    out = [m.transmit(i / 30, 200) for i in range(n)]
+    return [d[0] for d in out if d], "".join("x" if not d else "." for d in out)
+
+
+@pytest.mark.parametrize("loss", [LossConfig(), LossConfig(model="bernoulli", p=0.0),
+                                  LossConfig(model="gilbert_elliott", p_good_to_bad=0.0,
+                                             p_bad_to_good=1.0, loss_good=0.0)],
+                         ids=["none", "bernoulli p=0", "gilbert-elliott, never lossy"])
+def test_the_loss_model_does_not_move_the_delays(loss):
+    """Common random numbers: a loss model that loses nothing leaves every delay as it is,
+    and so do reordering and duplication (their own streams)."""
+    plain, _ = _pattern(link(GEV_DELAY))
+    delays, kept = _pattern(link(GEV_DELAY, loss=loss,
+                                 duplicate=DuplicateConfig(prob=0.3, extra_delay_s=0.01)))
+    assert set(kept) == {"."} and delays == plain
+
+
+def test_the_delay_model_does_not_move_the_losses():
+    loss = LossConfig(model="bernoulli", p=0.3)
+    patterns = {_pattern(link(delay, loss=loss, duplicate=dup))[1]
+                for delay in (GEV_DELAY, {"model": "constant", "value_s": 0.06},
+                              {"model": "uniform", "low_s": 0.01, "high_s": 0.02})
+                for dup in (DuplicateConfig(), DuplicateConfig(prob=0.5))}
+    assert len(patterns) == 1 and 0.2 < next(iter(patterns)).count("x") / 400 < 0.4
 
 
 # --- the paper preset (SPEC §1) ---------------------------------------------------------------
@@ -312,7 +346,10 @@ prob_delay = dict(prob=st.floats(0, 1), extra_delay_s=st.floats(0, 0.5))
 
 @settings(max_examples=80, deadline=None)
 @given(delay=st.sampled_from(DELAYS + ["trace"]), loss=st.sampled_from(LOSSES),
-       dup=st.builds(DuplicateConfig, **prob_delay), reo=st.builds(ReorderConfig, **prob_delay),
+       dup=st.builds(DuplicateConfig, **prob_delay),
+       reo=st.one_of(st.just(ReorderConfig()),  # a message it reorders is held > 0 s
+                     st.builds(ReorderConfig, prob=st.floats(0, 1),
+                               extra_delay_s=st.floats(1e-6, 0.5))),
        rate=st.one_of(st.just(RateConfig()), st.builds(
            RateConfig, bytes_per_s=st.floats(1e3, 1e6), queue_limit_bytes=st.integers(0, 5000))),
        msgs=st.lists(st.tuples(st.floats(0, 0.1), st.integers(0, 3000)), min_size=1,
@@ -465,6 +502,12 @@ BAD_CONFIGS = [
     ({"uplink": {"delay": 0.06}}, r"uplink\.delay must be a table"),
     ({"sideways": {}}, r"sideways is not a link direction"),
     ({"downlink": 3}, r"downlink must be a table"),
+    ({"uplink": {"delay": {"model": "constant"}}},  # it has a default, but it is required
+     r"uplink\.delay\.value_s is required by the delay model 'constant'"),
+    ({"uplink": {"delay": {}}}, r"uplink\.delay\.value_s is required"),
+    ({"uplink": {"reorder": {"prob": 0.5}}},  # held for nothing: nothing overtakes it
+     r"uplink\.reorder\.extra_delay_s must be > 0 when prob > 0"),
+    # a Gumbel far above the window's low end (its CDF at 0 s underflows) is fine: no error
 ]
 
 
@@ -478,6 +521,8 @@ def test_trace_config_errors_name_the_field(tiny_trace):
     base = {"model": "trace", "path": str(tiny_trace)}
     for extra, msg in [({"column": "owd_ms"}, r"downlink\.delay\.column 'owd_ms' is not in"),
                        ({"column": "owd"}, r"downlink\.delay\.column must be a column name"),
+                       ({"column": "t_send_s"}, r"downlink\.delay\.column must be a column "
+                                                r"name ending in _ms or _s \(not the time"),
                        ({"one_way_fraction": 0.0}, r"downlink\.delay\.one_way_fraction must be"),
                        ({"loop": 1}, r"downlink\.delay\.loop must be true or false"),
                        ({"offset_s": -0.01}, r"downlink\.delay\.offset_s: the smallest trace "
@@ -499,6 +544,11 @@ def test_toml_file_loading_and_errors(tiny_trace, tmp_path):
         load_link_pair(bad)
     with pytest.raises(FileNotFoundError):
         link_pair_config(tmp_path / "absent.toml")
+    gone = tmp_path / "gone.toml"
+    gone.write_text('[uplink.delay]\nmodel = "trace"\npath = "gone.csv"\n')
+    with pytest.raises(FileNotFoundError, match=r"gone\.toml: uplink\.delay\.path: delay "
+                                                r"trace not found: .*gone\.csv"):
+        link_pair_config(gone)
     with pytest.raises(ValueError, match="unknown link preset 'papr'"):
         link_pair_config("papr")
 
@@ -521,3 +571,16 @@ def test_presets_round_trip_and_are_read_only():
 def test_urban5g_example_lookahead():
     down, up = (LinkModel(c, np.random.default_rng(0)) for c in link_pair_config("urban5g"))
     assert down.min_delay_s == pytest.approx(0.1855) and up.min_delay_s == pytest.approx(0.0155)
+
+
+def test_extreme_parameters_give_numbers_not_overflows():
+    """The closed forms stay finite where exp() would overflow: the GEV's CDF far below its
+    location (a Gumbel 800 scales above the window's low end; ξ > 0 just above its lower
+    end) and the Pareto's quantile near 1 for a tiny shape (then +inf: redrawn)."""
+    assert Gev(0.0, 0.2, 0.00025).cdf(0.0) == 0.0
+    assert Gev(0.01, 1.0, 0.009).cdf(0.100001) == 0.0
+    assert Pareto(0.02, 0.01, 0.05).ppf(1 - 1e-7) == math.inf
+    down, _ = link_pair_config({"downlink": {"delay": {"model": "gev", "shape": 0.0,
+                                                       "loc_s": 0.2, "scale_s": 0.00025}}})
+    x, m = delays(down, 200)
+    assert 0.19 < x.min() and x.max() < 0.21 and m.min_delay_s == 0.0

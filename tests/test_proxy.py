@@ -214,13 +214,13 @@ def test_same_seed_same_frames_and_seed_matters():
     runs = []
     for seed in (21, 21, 22):
         h = Harness("lossy", seed=seed)
-        for m in _downlink_sequence():
+        for m in _downlink_sequence(1200):  # ~6 duplicates expected; none: p = 0.0025
             h.send(keys.DOWN, m)
         for i in range(300):
             h.send(keys.UP, steer(i, i * 33_333))
         runs.append({d: [essence(f) for f in h.deliveries(d)] for d in (keys.DOWN, keys.UP)})
         dup = [f for f in h.deliveries(keys.DOWN) if f.copy == 1]
-        assert dup, "the lossy preset duplicates 0.5 % of 400 downlink messages"
+        assert dup, "the lossy preset duplicates 0.5 % of the downlink messages"
         originals = {f.payload: f for f in h.deliveries(keys.DOWN) if f.copy == 0}
         for f in dup:
             assert f.t_deliver_us >= originals[f.payload].t_deliver_us
