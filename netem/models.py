@@ -24,7 +24,9 @@ Delay models (SI units, seconds)
               holds for one typical gap; without ``loop`` the last sample holds for ever.
 
 Every truncated model's window is intersected with the distribution's support and with
-[0, ∞) (delays are never negative); low_s defaults to that support minimum. A window
+[0, MAX_DELAY_S] (delays are never negative, nor longer than ten minutes); low_s defaults
+to that support minimum. A constant, a trace's samples, high_s and the extra delays of
+reordering and duplication above MAX_DELAY_S are refused. A window
 holding less than ``MIN_WINDOW_PROB`` of the distribution is rejected at configuration
 time, so the redraw loop (at most ``MAX_DRAWS`` tries) cannot realistically fail.
 Each random draw is ``dist.ppf(rng.random())``, the inverse CDF of one uniform, with the
@@ -85,6 +87,11 @@ import numpy as np
 
 from netem.distributions import Gev, Normal, Pareto, Uniform
 
+MAX_DELAY_S = 600.0
+"""The longest delay a link model may give (10 min): longer than any lap's time limit, and
+finite, so that the virtual clock's promises (a sender's time plus the least delay) stay
+near the run (an operator may run that far ahead of the vehicle's states, and would step
+for ever behind a delay of 1e12 s). A truncated model's window ends here at the latest."""
 MAX_DRAWS = 1000  #: tries of a truncated delay draw before giving up (RuntimeError)
 MIN_WINDOW_PROB = 0.05  #: least probability of a truncation window; 0.95**1000 ≈ 5e-23 failure
 _QUEUE_TOL_BYTES = 1e-6  # rounding slack of the backlog computed from times, bytes
@@ -241,6 +248,10 @@ class DelayConfig:
             _real(self, name)
         _real(self, "high_s", allow_inf=True)
         m = self.model
+        for name in ("value_s", "high_s"):  # (high_s = inf: the window ends at MAX_DELAY_S)
+            v = getattr(self, name)
+            if v is not None and math.isfinite(v):
+                _check(v <= MAX_DELAY_S, name, f"<= MAX_DELAY_S = {MAX_DELAY_S:g} s", v)
         if m == "constant":
             _check(self.value_s >= 0, "value_s", ">= 0", self.value_s)
         elif m == "trace":
@@ -350,7 +361,8 @@ class DuplicateConfig:
 
     def __post_init__(self) -> None:
         _check(0 <= _real(self, "prob") <= 1, "prob", "in [0, 1]", self.prob)
-        _check(_real(self, "extra_delay_s") >= 0, "extra_delay_s", ">= 0", self.extra_delay_s)
+        _check(0 <= _real(self, "extra_delay_s") <= MAX_DELAY_S, "extra_delay_s",
+               f"in [0, MAX_DELAY_S = {MAX_DELAY_S:g}] s", self.extra_delay_s)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> DuplicateConfig:
@@ -456,7 +468,7 @@ def _truncated(cfg: DelayConfig) -> tuple[Any, float, float, float]:
         dist = Pareto(cfg.shape, cfg.scale_s, cfg.loc_s or 0.0)
     s_lo, s_hi = dist.support()
     lo = max(cfg.low_s if cfg.low_s is not None else low, s_lo, 0.0)
-    hi = min(cfg.high_s if cfg.high_s is not None else math.inf, s_hi)
+    hi = min(cfg.high_s if cfg.high_s is not None else math.inf, s_hi, MAX_DELAY_S)
     return dist, lo, hi, dist.cdf(hi) - dist.cdf(lo) if hi > lo else 0.0
 
 
@@ -492,7 +504,10 @@ class _Trace:
         path = resolve_trace_path(cfg.path)
         header = _trace_header(path)
         _check_columns(header, cfg.column, path)
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
+        try:
+            data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
+        except ValueError as exc:  # numpy's text names the row and the column
+            raise ValueError(f"path: {path}: {exc}") from None
         self.t_s = data[:, header.index("t_send_s")]
         v = data[:, header.index(cfg.column)]
         if len(self.t_s) < 2 or not np.all(np.isfinite(data)) or np.any(np.diff(self.t_s) <= 0):
@@ -502,6 +517,9 @@ class _Trace:
         self.min_s = float(self.delay_s.min())
         if self.min_s < 0:
             raise ValueError(f"offset_s: the smallest trace delay is {self.min_s} s (< 0)")
+        if self.delay_s.max() > MAX_DELAY_S:
+            raise ValueError(f"scale, offset_s: the largest trace delay is "
+                             f"{self.delay_s.max():g} s (> MAX_DELAY_S = {MAX_DELAY_S:g} s)")
         self.period_s = float(self.t_s[-1] - self.t_s[0] + np.median(np.diff(self.t_s)))
         self.loop = cfg.loop
 

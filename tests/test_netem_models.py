@@ -497,7 +497,13 @@ BAD_CONFIGS = [
     ({"uplink": {"rate": {"bytes_per_s": -5}}}, r"uplink\.rate\.bytes_per_s must be >= 0"),
     ({"uplink": {"duplicate": {"prob": -0.1}}}, r"uplink\.duplicate\.prob must be in \[0, 1\]"),
     ({"uplink": {"reorder": {"extra_delay_s": -1}}},
-     r"uplink\.reorder\.extra_delay_s must be >= 0"),
+     r"uplink\.reorder\.extra_delay_s must be in \[0, MAX_DELAY_S = 600\] s"),
+    ({"downlink": {"delay": {"model": "constant", "value_s": 1e12}}},  # ran ahead for ever
+     r"downlink\.delay\.value_s must be <= MAX_DELAY_S = 600 s"),
+    ({"downlink": {"delay": {**GEV_OK, "high_s": 1e4}}},
+     r"downlink\.delay\.high_s must be <= MAX_DELAY_S = 600 s"),
+    ({"downlink": {"delay": {**GEV_OK, "loc_s": 1e6}}},
+     r"downlink\.delay\.low_s, high_s: the window \[1e\+06, 600\] s holds 0 of"),
     ({"uplink": {"jitter": {}}}, r"uplink\.jitter is not a link table"),
     ({"uplink": {"delay": 0.06}}, r"uplink\.delay must be a table"),
     ({"sideways": {}}, r"sideways is not a link direction"),
@@ -526,9 +532,19 @@ def test_trace_config_errors_name_the_field(tiny_trace):
                        ({"one_way_fraction": 0.0}, r"downlink\.delay\.one_way_fraction must be"),
                        ({"loop": 1}, r"downlink\.delay\.loop must be true or false"),
                        ({"offset_s": -0.01}, r"downlink\.delay\.offset_s: the smallest trace "
-                                             r"delay is -0\.005 s")]:
+                                             r"delay is -0\.005 s"),
+                       ({"offset_s": 601.0}, r"downlink\.delay\.scale, offset_s: the largest "
+                                             r"trace delay is 601\.\d+ s \(> MAX_DELAY_S")]:
         with pytest.raises(ValueError, match="^" + msg):
             link_pair_config({"downlink": {"delay": {**base, **extra}}})
+
+
+def test_a_trace_that_is_not_numbers_names_its_file_and_row(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t_send_s,rtt_ms\n0,abc\n1,x\n")
+    with pytest.raises(ValueError, match=r"^downlink\.delay\.path: .*bad\.csv: could not "
+                                         r"convert string 'abc'.* row 0"):
+        link_pair_config({"downlink": {"delay": {"model": "trace", "path": str(bad)}}})
 
 
 def test_toml_file_loading_and_errors(tiny_trace, tmp_path):
