@@ -858,7 +858,7 @@ def run_virtual_inprocess(nodes: list[Node], stop: threading.Event | None = None
 
     Deterministic: the in-memory transport delivers synchronously, and a node ticks only
     when :meth:`Node.ready`; the node order of the round-robin does not matter. ``stop``
-    set: return between two rounds, the nodes not finished.
+    set: return before the next step, the nodes not finished.
     """
     for n in nodes:
         n.start()
@@ -880,6 +880,8 @@ def run_virtual_inprocess(nodes: list[Node], stop: threading.Event | None = None
                 progressed = True
                 continue
             while t is not None and n.ready(t):
+                if stop is not None and stop.is_set():  # a node may run far ahead alone
+                    return
                 n.step(t)
                 progressed = True
                 t = n.next_tick_us()

@@ -446,6 +446,33 @@ def test_the_runtime_knows_no_node_names():
     assert a.inbox.depends_on == ("beta", "mid") and a.clock_stats()["overruns"] == 0
 
 
+def test_a_stop_ends_the_virtual_run_even_while_one_node_runs_ahead():
+    """A node that is always ready (as an operator whose downlink delay is long: it may run
+    that far ahead) does not keep the round-robin from seeing the stop."""
+    import threading
+
+    from common.runtime import run_virtual_inprocess
+
+    stop = threading.Event()
+
+    class Ahead:  # the part of Node that run_virtual_inprocess uses
+        steps = 0
+        start = announce = finish = lambda self: None
+        peers_present = ready = lambda self, *a: True
+
+        def next_tick_us(self):  # (a run the stop did not end ends here: fails, no hang)
+            return self.steps * 10_000 if self.steps < 100_000 else None
+
+        def step(self, t_us):
+            self.steps += 1
+            if self.steps == 1000:
+                stop.set()
+
+    node = Ahead()
+    run_virtual_inprocess([node], stop)
+    assert node.steps == 1000
+
+
 @pytest.mark.parametrize("mode", ["lad", "srpt-actual"])
 def test_the_operator_keeps_its_promises_and_sends_few_clocks(tmp_path, mode):
     """The operator promises its next decision, not its next tick (it decides only on a
