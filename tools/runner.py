@@ -119,7 +119,12 @@ def prepare_run(cfg: RunConfig) -> tuple[RunConfig, Path]:
             changes["zenoh"] = cfg.zenoh.on_loopback(free_port())
     cfg = dataclasses.replace(cfg, **changes)
     run_dir = Path(cfg.out_dir).expanduser().resolve() / cfg.run_id
-    run_dir.mkdir(parents=True, exist_ok=False)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=False)
+    except FileExistsError:  # e.g. a run folder's config.toml given back as it is
+        raise ValueError(f"run_id {cfg.run_id!r}: the run folder {run_dir} exists already "
+                         f"(give another with --set run_id=NAME, or run_id = \"run\" for a "
+                         f"fresh one)") from None
     (run_dir / "config.toml").write_text(to_toml(cfg))
     return cfg, run_dir
 
@@ -240,8 +245,10 @@ def run_inprocess(cfg: RunConfig, run_dir: Path, plant=None, viz=None, nmpc=None
             if errors:
                 raise errors[0]
         veh = vehicle.summary
-        if stop is not None and stop.is_set() and vehicle.next_tick_us() is not None:
-            veh = {**(veh or vehicle.result()), "interrupted": True}  # what it has so far
+        if stop is not None and stop.is_set() and (veh is None
+                                                   or vehicle.next_tick_us() is not None):
+            # what it has so far (also at its last tick, before it finished)
+            veh = {**(veh or vehicle.result()), "interrupted": True}
         results = {"vehicle": veh, "operator": operator.result()}
     finally:
         results["netem"] = proxy.stats()
