@@ -146,6 +146,11 @@ class SafetyConfig:
                              "speed_guard_margin (it holds below where the guard engages)")
 
 
+QP_SOLVERS = ("daqp", "qpoases")
+"""The CasADi conic plugins the NMPC can solve its QP with (their options:
+:data:`vehicle_side.nmpc.QP_OPTIONS`, which has these keys)."""
+
+
 @dataclass(frozen=True)
 class VehicleNodeConfig:
     """The vehicle node's schedule and safety settings."""
@@ -184,6 +189,9 @@ class VehicleNodeConfig:
         if self.state_rate_hz > 100.0:
             raise ValueError("vehicle.state_rate_hz must be ≤ 100 (the node's base tick)")
         _non_negative(self, "max_time_s", "s_end_m", "telemetry_rate_hz", "off_course_m")
+        if self.nmpc_qp_solver not in QP_SOLVERS:
+            raise ValueError(f"vehicle.nmpc_qp_solver must be one of {list(QP_SOLVERS)}, got "
+                             f"{self.nmpc_qp_solver!r}")
 
 
 @dataclass(frozen=True)
@@ -323,7 +331,10 @@ class ZenohSettings:
             raise ValueError(f"zenoh.{exc}") from None
 
     def check_files(self, roles=("proxy", "vehicle", "operator")) -> None:
-        """FileNotFoundError naming the TLS files of ``roles`` that are missing."""
+        """FileNotFoundError naming the JSON5 file or the TLS files of ``roles`` that are
+        missing."""
+        if self.json5_file and not Path(self.json5_file).expanduser().is_file():
+            raise FileNotFoundError(f"zenoh.json5_file: no such file: {self.json5_file}")
         for role in roles:
             files = self.tls_files(role)
             if files is not None:
@@ -545,6 +556,8 @@ def merge_override(d: dict, path: list[str], value: Any) -> None:
 def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
     """The table in a TOML file; FileNotFoundError or ValueError naming the file."""
     p = Path(path).expanduser()
+    if p.is_dir():
+        raise ValueError(f"{what} {p} is a directory, not a TOML file")
     if not p.is_file():
         raise FileNotFoundError(f"{what} not found: {p}")
     try:

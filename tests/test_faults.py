@@ -108,6 +108,12 @@ BAD_INPUTS = {
     "missing trace": (["--delay", "{tmp}/trace.toml"], "delay trace not found"),
     "bad track": (["--track", "{tmp}/track.csv"], "unknown column"),
     "unknown preset": (["--delay", "warp"], "unknown link preset 'warp'"),
+    "missing zenoh json5 file": (["--set", "zenoh.json5_file='{tmp}/gone.json5'"],
+                                 "zenoh.json5_file: no such file"),
+    "unknown QP solver": (["--set", "vehicle.nmpc_qp_solver='bogus'"],
+                          "vehicle.nmpc_qp_solver must be one of ['daqp', 'qpoases']"),
+    "summary into a folder": (["--summary", "{tmp}"], "is a folder: give a file"),
+    "config is a folder": (["--config", "{tmp}"], "is a directory, not a TOML file"),
 }
 
 
@@ -125,6 +131,39 @@ def test_bad_input_ends_srpt_run_at_once_with_its_cause(tmp_path, case):
     assert line.startswith("srpt run: error: ") and cause in line
     assert not (tmp_path / "runs").exists()  # no run folder, no node started
     assert wall_s < 30  # was a 62 s hang
+
+
+@pytest.mark.parametrize("transport", ["inprocess", "zenoh"])
+def test_an_end_beyond_the_track_is_one_line(tmp_path, transport):
+    """vehicle.s_end_m past the track's end: refused when the vehicle is built (it would
+    stand at the end until the time limit), in one line, exit 2."""
+    rc, err, _ = srpt("run", "--transport", transport, "--set", "vehicle.s_end_m=500.0",
+                      "--out-dir", str(tmp_path / "runs"))
+    assert rc == 2 and "Traceback" not in err
+    assert "vehicle.s_end_m = 500 m is beyond the track's end (438.0 m)" in one_line(err)
+
+
+def test_a_taken_run_id_is_one_line(tmp_path):
+    """A run folder's config.toml given back as it is names its run id, already taken."""
+    out = tmp_path / "runs"
+    args = ("run", "--transport", "inprocess", "--out-dir", str(out), "--set",
+            "vehicle.max_time_s=1.0")
+    assert srpt(*args)[0] == 1  # the lap did not complete in 1 s
+    (run_dir,) = out.iterdir()
+    rc, err, _ = srpt(*args, "--config", str(run_dir / "config.toml"))
+    assert rc == 2 and one_line(err) == (
+        f"srpt run: error: run_id {run_dir.name!r}: the run folder {run_dir} exists already "
+        f"(give another with --set run_id=NAME, or run_id = \"run\" for a fresh one)")
+
+
+@pytest.mark.parametrize("args", [("bench", "auth", "--n", "0"), ("bench", "wall", "--rounds",
+                                  "0"), ("bench", "startup", "--repeat", "-1"),
+                                  ("tune-q", "--maxiter", "0"), ("sweep", "k1-tuning",
+                                  "--dry-run", "--workers", "-1"), ("bench", "fuzz", "x")])
+def test_counts_below_their_least_are_refused_by_the_parser(args):
+    rc, err, _ = srpt(*args)
+    assert rc == 2 and "Traceback" not in err
+    assert ("must be ≥ " in err or "not an integer: 'x'" in err), err
 
 
 def test_standalone_nodes_refuse_a_bad_config_in_one_line(tmp_path):

@@ -545,6 +545,13 @@ def test_nmpc_from_above_the_speed_cap_brakes_without_failing(nmpc):
         assert np.all(state.z[3, 1:] <= 1.05 * V_REF + 1e-6)
 
 
+def test_the_config_knows_the_qp_solvers_the_nmpc_has_options_for():
+    from common.config import QP_SOLVERS
+    from vehicle_side.nmpc import QP_OPTIONS
+
+    assert set(QP_SOLVERS) == set(QP_OPTIONS) and NmpcParams().qp_solver in QP_SOLVERS
+
+
 def test_kkt_check_accepts_the_optimum_and_rejects_wrong_answers():
     """The solve status check: a QP with an active bound and an active constraint, solved by
     the NMPC's QP solver, passes; a moved step, a flipped multiplier or a NaN fails."""

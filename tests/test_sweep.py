@@ -235,11 +235,11 @@ def test_resume_after_an_interruption(tmp_path, monkeypatch):
         b"cut short"
 
 
-FAILING = {  # a point whose run raises: the NMPC's QP solver does not exist
+FAILING = {  # a point whose run raises: its end is beyond the track's (the vehicle refuses)
     "name": "failing",
     "base": {"vehicle": {"s_end_m": 15.0}, "delay": "none"},
     "cases": [{"mode": "lad"},
-              {"mode": "srpt-actual", "vehicle.nmpc_qp_solver": "nosuchsolver"},
+              {"mode": "srpt-actual", "vehicle.s_end_m": 9999.0},
               {"mode": "lad", "operator.k1_radpm": 0.2}],
 }
 
@@ -249,12 +249,12 @@ def test_a_point_that_raises_is_recorded_and_the_sweep_goes_on(tmp_path, workers
     rows = sw.run_sweep(parse_spec(FAILING), tmp_path, workers=workers, progress=False)
     assert [r["status"] for r in rows] == ["ok", "failed", "ok"]
     bad = rows[1]
-    assert "nosuchsolver" in bad["error"] and bad["vehicle.nmpc_qp_solver"] == "nosuchsolver"
+    assert "beyond the track" in bad["error"] and bad["vehicle.s_end_m"] == 9999.0
     assert "Traceback" in (tmp_path / "errors" / f"{bad['point_id']}.txt").read_text()
     table = pq.read_table(tmp_path / "results.parquet").to_pylist()
     assert [t["status"] for t in table] == ["ok", "failed", "ok"]
     assert cli.main(["sweep-report", str(tmp_path), "--out", str(tmp_path / "rep")]) == 0
-    assert "nosuchsolver" in (tmp_path / "rep" / "report.md").read_text()
+    assert "9999" in (tmp_path / "rep" / "report.md").read_text()
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, PermissionError,
@@ -44,6 +45,20 @@ def exit_process(rc: int) -> None:
         except (OSError, ValueError):  # closed or a broken pipe: nothing more to say
             pass
     os._exit(rc)
+
+
+def at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer ≥ ``minimum`` (argparse's error names the option)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be ≥ {minimum}, got {value}")
+        return value
+
+    return parse
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:

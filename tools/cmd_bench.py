@@ -43,7 +43,7 @@ import json
 import platform
 import time
 
-from tools.cli_common import add_config_args
+from tools.cli_common import add_config_args, at_least
 from tools.node_process import ROLE_MODULES
 
 
@@ -56,14 +56,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     bp.add_argument("--sim-seconds", type=float, default=60.0,
                     help="simulated time per measurement, s (default 60; at most one lap "
                          "of the track, ~72 s)")
-    bp.add_argument("--repeat", type=int, default=3,
+    bp.add_argument("--repeat", type=at_least(1), default=3,
                     help="repetitions; the best is reported (default 3)")
     bp.add_argument("--json", action="store_true", help="print the figures as JSON")
     bp.set_defaults(func=bench_plant)
     br = bsub.add_parser("run", help="realtime factor of a whole lap, in-process and over Zenoh")
     br.add_argument("--mode", default="srpt-actual",
-                    help="teleoperation mode (default srpt-actual: it completes the lap "
-                         "with the paper delay; the look-ahead driver leaves the road)")
+                    help="teleoperation mode (default srpt-actual)")
     br.add_argument("--delay", default="paper", help="link preset or file (default paper)")
     br.add_argument("--noise-set", type=int, default=None, choices=range(1, 6), metavar="1..5",
                     help="srpt-ekf: measurement-noise set (default 1)")
@@ -76,7 +75,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     br.set_defaults(func=bench_run)
     bw = bsub.add_parser("wall", help="wall time of the whole srpt run command, over Zenoh "
                          "against in-process")
-    bw.add_argument("--rounds", type=int, default=5,
+    bw.add_argument("--rounds", type=at_least(1), default=5,
                     help="rounds of one command per transport (default 5)")
     bw.add_argument("--mode", default="srpt-actual", help="teleoperation mode (default "
                     "srpt-actual)")
@@ -87,7 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     bw.set_defaults(func=bench_wall)
     bs = bsub.add_parser("startup", help="import and build time of each node process "
                          "before its loop")
-    bs.add_argument("--repeat", type=int, default=5,
+    bs.add_argument("--repeat", type=at_least(1), default=5,
                     help="fresh interpreters per role; the best is reported (default 5)")
     bs.add_argument("--json", action="store_true", help="print the figures as JSON")
     bs.set_defaults(func=bench_startup)
@@ -95,17 +94,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "Zenoh on loopback")
     bx.add_argument("--delay", default="paper", help="link preset or file whose downlink is "
                     "used (default paper)")
-    bx.add_argument("--n", type=int, default=400, help="messages (default 400)")
+    bx.add_argument("--n", type=at_least(1), default=400, help="messages (default 400)")
     bx.add_argument("--rate-hz", type=float, default=100.0, help="send rate (default 100)")
     bx.add_argument("--json", action="store_true", help="print the figures as JSON")
     bx.set_defaults(func=bench_proxy)
     ba = bsub.add_parser("auth", help="cost per message of signing and verifying")
-    ba.add_argument("--n", type=int, default=20000, help="messages per timing (default 20000)")
+    ba.add_argument("--n", type=at_least(1), default=20000,
+                    help="messages per timing (default 20000)")
     ba.add_argument("--json", action="store_true", help="print the figures as JSON")
     ba.set_defaults(func=bench_auth)
     bf = bsub.add_parser("fuzz", help="fuzz the decoder and verifier of the proxy and the "
                          "receivers; counts by outcome")
-    bf.add_argument("n", type=int, help="inputs, e.g. 1000000")
+    bf.add_argument("n", type=at_least(1), help="inputs, e.g. 1000000")
     bf.add_argument("--seed", type=int, default=0, help="seed of the mutations (default 0)")
     bf.add_argument("--json", action="store_true", help="print the counts as JSON")
     bf.set_defaults(func=bench_fuzz)
@@ -127,8 +127,6 @@ def bench_auth(args: argparse.Namespace) -> int:
 def bench_fuzz(args: argparse.Namespace) -> int:
     from tools.auth_bench import fuzz
 
-    if args.n < 1:
-        raise ValueError("n must be ≥ 1")
     out = fuzz(args.n, args.seed, report_every=0 if args.json else 100_000)
     if args.json:
         print(json.dumps(out, indent=2))
@@ -197,8 +195,8 @@ def bench_plant(args: argparse.Namespace) -> int:
     from vehicle_side.environment import RoadPlant
     from vehicle_side.plant import Plant
 
-    if not args.sim_seconds > 0 or args.repeat < 1:
-        raise ValueError("--sim-seconds must be positive and --repeat ≥ 1")
+    if not args.sim_seconds > 0:
+        raise ValueError("--sim-seconds must be positive")
     compiled = Plant()
     interpreted = Plant(compile=False)
     road = RoadPlant(Track.default(), compiled)
@@ -321,8 +319,6 @@ def bench_wall(args: argparse.Namespace) -> int:
     import sys
     import tempfile
 
-    if args.rounds < 1:
-        raise ValueError(f"--rounds must be ≥ 1, got {args.rounds}")
     out = tempfile.mkdtemp(prefix="srpt-bench-wall-")
     cmd = [sys.executable, "-m", "tools.cli", "run", "--mode", args.mode, "--delay",
            args.delay, "--seed", str(args.seed), "--out-dir", out,

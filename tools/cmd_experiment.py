@@ -21,6 +21,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tools.cli_common import at_least
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     e = sub.add_parser("experiment", help="run the paper's experiment grid and report it",
@@ -29,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--out", type=Path, default=Path("runs") / "experiment-paper",
                    metavar="DIR", help="output folder (default runs/experiment-paper); the "
                    "runs go to DIR/sweep, reuse DIR to resume")
-    e.add_argument("--workers", type=int, default=None, metavar="N",
+    e.add_argument("--workers", type=at_least(0), default=None, metavar="N",
                    help="local worker processes (default: one per core); 0 = one after "
                         "another in this process")
     e.add_argument("--scheduler", default=None, metavar="ADDR",

@@ -110,6 +110,8 @@ def _export_mcap(args: argparse.Namespace, run_dir: str) -> None:
 def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     from common.config import load_config
 
+    if args.summary is not None and args.summary.is_dir():  # found before the lap, not after
+        raise ValueError(f"--summary {args.summary} is a folder: give a file to write")
     station = None
     if args.operator == "human":
         from operator_side.station.config import require_wall_clock
@@ -148,8 +150,10 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
         print(f"srpt run: {exc}", file=sys.stderr)
         if exc.summary is not None:
             _write_summary(args.summary, exc.summary)
-            print(f"srpt run: the lap so far ({exc.summary['sim_time_s']:.2f} s simulated) "
-                  f"in {Path(exc.summary['run_dir']) / 'summary.json'}", file=sys.stderr)
+            if exc.summary["sim_time_s"] > 0:  # (a node refusing its input ran no tick)
+                print(f"srpt run: the lap so far ({exc.summary['sim_time_s']:.2f} s "
+                      f"simulated) in {Path(exc.summary['run_dir']) / 'summary.json'}",
+                      file=sys.stderr)
             _export_mcap(args, exc.summary["run_dir"])
         return EXIT_USER_ERROR if exc.user_error else EXIT_NODE_FAILED
     from common.metrics import format_region_table  # numpy: after the node processes started

@@ -20,6 +20,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tools.cli_common import at_least
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sweep", help="run a parameter sweep (Dask distributed, resumable)",
@@ -28,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(paper-grid, k1-tuning, delay-scaling)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="sweep folder (default runs/sweeps/<spec name>); reuse it to resume")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
+    p.add_argument("--workers", type=at_least(0), default=None, metavar="N",
                    help="local worker processes (default: one per core); 0 = serial in "
                         "this process, without Dask")
     p.add_argument("--scheduler", default=None, metavar="ADDR",

@@ -11,12 +11,15 @@ from __future__ import annotations
 import argparse
 import json
 
+from tools.cli_common import at_least
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("tune-q", help="tune the EKF's Q on a recorded lap (paper §2)",
                        description=__doc__)
     p.add_argument("--seed", type=int, default=1, help="seed of the lap and the noise")
-    p.add_argument("--maxiter", type=int, default=80, help="Nelder-Mead iterations")
+    p.add_argument("--maxiter", type=at_least(1), default=80,
+                   help="Nelder-Mead iterations (default 80)")
     p.add_argument("--start", choices=("paper", "poor"), default="paper",
                    help="start from the paper's Q or from a deliberately poor one (std ×0.1)")
     p.add_argument("--out-dir", default=None, help="run folder for the recorded lap")
@@ -35,8 +38,6 @@ def run(args: argparse.Namespace) -> int:
     from tools import runner
     from tools.tune_q import record, tune
 
-    if args.maxiter < 1:
-        raise ValueError("--maxiter must be ≥ 1")
     out = args.out_dir or tempfile.mkdtemp(prefix="srpt-tune-")
     try:
         s = runner.run(load_config(None, [], mode="srpt-actual", transport="inprocess",

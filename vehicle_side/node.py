@@ -34,7 +34,7 @@ from vehicle_side.nmpc import Nmpc
 from vehicle_side.plant import Plant
 from vehicle_side.recorder import VehicleRecorder, VehicleTelemetry
 from vehicle_side.stack import TICK_US, VehicleStack
-from vehicle_side.watchdog import Watchdog, run_end
+from vehicle_side.watchdog import Watchdog, end_of_run_s, run_end
 
 
 class VehicleNode(Node):
@@ -58,7 +58,7 @@ class VehicleNode(Node):
                                         live=not self.clock.conservative)
         self.inbox = self.add_inbox(keys.UP, (SteerCommand, ReferencePose))
         self.down = self.add_outbox(keys.DOWN)
-        self.s_end = self.vc.s_end_m or track.length_m - 0.5
+        self.s_end = end_of_run_s(self.vc.s_end_m, track.length_m)
         self.max_time_us = int(1e6 * (self.vc.max_time_s
                                       or 3.0 * track.length_m / self.stack.v_ref + 10.0))
         self.state_period_us = 1e6 / self.vc.state_rate_hz

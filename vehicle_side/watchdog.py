@@ -49,3 +49,13 @@ def run_end(s_m: float, dy_m: float, s_end_m: float, off_course_m: float, timed_
             else f"stopped after an estimator fault at s = {s_m:.1f} m; run ended" if held
             else None)
     return s_m >= s_end_m and not off, off, text
+
+
+def end_of_run_s(s_end_m: float, track_length_m: float) -> float:
+    """Where the run ends, m of arc length: ``s_end_m`` (``vehicle.s_end_m``), or with 0
+    half a metre before the track's end; ValueError beyond the track, where the car would
+    stand at its end until the time limit."""
+    if s_end_m > track_length_m:
+        raise ValueError(f"vehicle.s_end_m = {s_end_m:g} m is beyond the track's end "
+                         f"({track_length_m:.1f} m)")
+    return s_end_m or track_length_m - 0.5
