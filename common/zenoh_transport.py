@@ -9,6 +9,7 @@ virtual-clock synchronisation relies on nothing being dropped below the proxy.
 from __future__ import annotations
 
 import json
+import os
 import re
 import threading
 import time
@@ -26,6 +27,14 @@ instead of waiting up to 0.5 s for its first connection when the proxy is not li
 yet. They send nothing before their peers' liveliness tokens are seen
 (:func:`common.runtime.run_node`), so the node is built while the link comes up."""
 
+
+RUNTIME_ENV = "ZENOH_RUNTIME"
+RUNTIME_DEFAULT = "(rx: (worker_threads: 1))"
+"""Zenoh's receive runtime with one worker thread (its default: two), set in the
+environment before a process's first session unless ``$ZENOH_RUNTIME`` is set already (Zenoh
+reads it once per process). A node has one or two links, and a sample handed between two
+receive threads costs more than it gains on a loaded host (PERFORMANCE.md, "A node's
+start")."""
 
 CONNECT_POLL_S = 0.005
 """How often :meth:`ZenohTransport.wait_connected` looks at the session's links (a node's
@@ -133,6 +142,7 @@ class ZenohTransport(Transport):
 
     def __init__(self, config: ZenohConfig):
         self.config = config
+        os.environ.setdefault(RUNTIME_ENV, RUNTIME_DEFAULT)
         self._opened = time.monotonic()
         try:
             self.session = zenoh.open(config.to_zenoh())
