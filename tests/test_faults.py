@@ -37,8 +37,9 @@ def _keys(monkeypatch):
     from common.auth import ENV_VAR, Keyring
 
     monkeypatch.setenv(ENV_VAR, Keyring.generate().dumps())
-LONG = ["vehicle.s_end_m=1000.0", "vehicle.off_course_m=0.0"]
-"""A run that drives on until its time limit (never completes, never leaves the course)."""
+LONG = ["vehicle.off_course_m=0.0"]
+"""A run that never leaves the course; with a time limit below the lap's (~72 s) it drives
+on until that limit and never completes."""
 
 
 def srpt(*args: str, timeout: float = 120.0, cwd: Path | None = None
@@ -114,6 +115,8 @@ BAD_INPUTS = {
                           "vehicle.nmpc_qp_solver must be one of ['daqp', 'qpoases']"),
     "summary into a folder": (["--summary", "{tmp}"], "is a folder: give a file"),
     "config is a folder": (["--config", "{tmp}"], "is a directory, not a TOML file"),
+    "the page's options without a person": (["--port", "8000", "--start-in", "5"],
+                                            "--port, --start-in: for --operator human only"),
 }
 
 

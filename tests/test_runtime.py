@@ -122,8 +122,7 @@ model = "gilbert_elliott"
 p_good_to_bad = 0.01
 p_bad_to_good = 0.01
 """)
-    s = runner.run(load_config(None, ["vehicle.max_time_s=40.0", "vehicle.s_end_m=1000.0",
-                                      "vehicle.off_course_m=0.0"],
+    s = runner.run(load_config(None, ["vehicle.max_time_s=40.0", "vehicle.off_course_m=0.0"],
                                mode="lad", transport="inprocess", delay=str(link), seed=2,
                                out_dir=str(tmp_path)))
     assert s["safe_stops"] >= 1 and s["messages"]["dropped"] > 0
@@ -149,8 +148,8 @@ def test_killed_operator_stops_the_car_and_restart_resumes(tmp_path):
     import signal
     import subprocess
 
-    cfg = load_config(None, ["vehicle.max_time_s=14.0", "vehicle.s_end_m=1000.0",
-                             "vehicle.off_course_m=0.0"], mode="lad", clock="wall", delay="paper",
+    cfg = load_config(None, ["vehicle.max_time_s=14.0", "vehicle.off_course_m=0.0"],
+                      mode="lad", clock="wall", delay="paper",
                       out_dir=str(tmp_path))
     cfg, run_dir = runner.prepare_run(cfg)
     ring = runner.run_keyring(cfg)

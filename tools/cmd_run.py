@@ -33,6 +33,9 @@ from tools.cli_common import (
     add_config_args,
 )
 
+START_IN_S = 10.0
+"""``--operator human``: seconds from launch to the run's start by default."""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run vehicle, proxy and operator; print region-wise dY",
@@ -68,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="model: the look-ahead driver or the human model (default); human: "
                         "a person drives from the station's web page (srpt station; wall "
                         "clock)")
-    p.add_argument("--start-in", type=float, default=10.0, metavar="S",
+    p.add_argument("--start-in", type=float, default=None, metavar="S",
                    help="--operator human: seconds from launch to the run's start, to open "
                         "the page (default 10)")
     from tools.cmd_station import add_station_args
@@ -113,6 +116,10 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     if args.summary is not None and args.summary.is_dir():  # found before the lap, not after
         raise ValueError(f"--summary {args.summary} is a folder: give a file to write")
     station = None
+    given = [f"--{k.replace('_', '-')}" for k in ("station_config", "host", "port", "token",
+                                                  "start_in") if getattr(args, k) is not None]
+    if given and args.operator != "human":  # the page's options would do nothing
+        raise ValueError(f"{', '.join(given)}: for --operator human only")
     if args.operator == "human":
         from operator_side.station.config import require_wall_clock
         from tools.cmd_station import station_config
@@ -132,6 +139,7 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     if station is not None and station.port == 0:  # the page's address is printed first
         station = dataclasses.replace(station, port=runner.free_port())
     if station is not None:
+        args.start_in = START_IN_S if args.start_in is None else args.start_in
         if args.start_in < 0:
             raise ValueError(f"--start-in must be ≥ 0, got {args.start_in}")
         cfg = dataclasses.replace(cfg, wall_origin_unix_us=time.time_ns() // 1000
