@@ -36,7 +36,7 @@ import json
 import os
 import secrets
 import stat
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 TAG_BYTES = 16
@@ -138,9 +138,9 @@ class Sealer:
 
 @dataclass(frozen=True)
 class Keyring:
-    """Base keys by label (a key file's content)."""
+    """Base keys by label (a key file's content); its repr shows the labels only."""
 
-    keys: dict[str, bytes]
+    keys: dict[str, bytes] = field(repr=False)
 
     def __post_init__(self):
         for label, k in self.keys.items():

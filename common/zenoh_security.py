@@ -49,7 +49,7 @@ MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_qu
             "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
 """The message kinds of Zenoh 1.x's ACL (``AclMessage`` in zenoh-config)."""
 _PATH = re.compile(r"^[A-Za-z0-9_]+(/[A-Za-z0-9_]+)*$")
-_SECRET = re.compile(r"(^|/)(password|[a-z_]*_base64)$")
+_SECRET = re.compile(r"(^|/)(password|[a-z_]*_base64|[a-z_]*private_key_pem)$")
 
 
 def cert_file(role: str) -> str:

@@ -524,3 +524,9 @@ def test_the_proxy_counts_a_node_alive_only_from_its_heartbeats():
             auth.sealer("e2e/down").seal(hb)))
         assert proxy.beats.fresh("vehicle") == (auth.keyring is not OTHER)
     assert proxy.stats()["downlink"]["rejected_by_reason"] == {"tag": 1}
+
+
+def test_a_keyrings_repr_shows_no_key():
+    ring = Keyring.generate()
+    assert all(k.hex() not in repr(ring) and repr(k) not in repr(ring)
+               for k in ring.keys.values())

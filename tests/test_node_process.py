@@ -44,6 +44,7 @@ def test_a_forked_node_is_a_process_of_its_own(tmp_path, monkeypatch):
         assert os.getpgid(p.pid) == p.pid != os.getpgid(0)
         assert (proc / "cwd").resolve() == tmp_path.resolve()
         assert p.poll() is None
+        assert out.stat().st_mode & 0o777 == 0o600  # (a station prints its token there)
         time.sleep(0.5)  # inside its wait for the proxy
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=20) == 130

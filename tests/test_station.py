@@ -47,6 +47,8 @@ def test_parse_input_takes_a_page_sample_and_names_a_bad_field():
             parse_input({**SAMPLE, key: bad})
     with pytest.raises(ValueError, match="JSON object"):
         parse_input([1, 2])
+    with pytest.raises(ValueError, match="input.steer must be a finite number"):
+        parse_input({**SAMPLE, "steer": 10**400})  # no float of it (was an OverflowError)
 
 
 def test_dead_man_needs_an_active_control_on_a_visible_page_within_the_time():
@@ -173,6 +175,40 @@ def test_loopback_server_answers_only_for_a_loopback_host():
         server.close()
     assert is_loopback("127.0.0.2") and is_loopback("[::1]") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("car.local")  # noqa: S104
+
+
+def test_the_page_may_not_be_framed_and_bad_json_keeps_the_socket():
+    """Every response forbids framing (keys typed into a frame would drive the car); a
+    websocket message nested 5000 deep (a RecursionError in json) is a bad message, and the
+    socket stays open: a ping after it is answered."""
+    import asyncio
+
+    import aiohttp
+
+    server = StationServer("127.0.0.1", 0, "", lambda obj, t: None, lambda: {})
+    server.start()
+    base = f"http://127.0.0.1:{server.port}/"
+
+    async def talk():
+        async with aiohttp.ClientSession() as s:
+            async with s.get(base) as r:
+                headers = dict(r.headers)
+            async with s.ws_connect(base + "ws", origin=base.rstrip("/")) as ws:
+                assert json.loads((await ws.receive()).data)["type"] == "hello"
+                await ws.send_str("[" * 5000 + "]" * 5000)
+                await ws.send_str(json.dumps({"type": "ping", "t": 7}))
+                while True:
+                    msg = json.loads((await ws.receive(timeout=10)).data)
+                    if msg["type"] == "pong":
+                        return headers, msg
+
+    try:
+        headers, pong = asyncio.run(talk())
+    finally:
+        server.close()
+    assert headers["X-Frame-Options"] == "DENY"
+    assert headers["Content-Security-Policy"] == "frame-ancestors 'none'"
+    assert pong["t"] == 7 and server.bad_messages == 1
 
 
 def test_server_publishes_from_another_thread_without_a_page():

@@ -165,6 +165,7 @@ def test_zenoh_section_settings_and_errors(tmp_path):
         "zenoh.proxy.cert=/x/n.pem": "zenoh.netem: TLS needs the CA certificate",
         "zenoh.json5.transport/auth/usrpwd/password=hunter2": "secret",
         "zenoh.json5.transport/link/tls/listen_private_key_base64=abc": "secret",
+        "zenoh.json5.transport/auth/pubkey/private_key_pem=abc": "secret",
         "zenoh.mtls=true": r"unknown setting\(s\) in \[zenoh\]: mtls",
         "zenoh.vehicle.certificate=x": r"unknown setting\(s\) in \[zenoh.vehicle\]",
     }

@@ -84,6 +84,7 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
     cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, **{role: ep}))
     track = preflight.check_node(cfg, args.role)  # before any session or run folder
     keyring = find_keyring(args.keys or cfg.auth.key_file)
+    os.environ.pop(ENV_VAR, None)  # read: not in what this node starts (the C compiler…)
     if keyring is None:
         raise ValueError(f"no keys: give --keys FILE (make one with 'srpt keys init FILE'), "
                          f"auth.key_file, or ${ENV_VAR}")

@@ -84,7 +84,8 @@ def _node_main(args: list[str], output: str, env: dict[str, str], cwd: str) -> N
         os.setpgid(0, 0)  # a Ctrl-C reaches the launcher alone, which then stops the nodes
         for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             signal.signal(s, signal.SIG_DFL)
-        fd = os.open(output, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        # 0600: the station prints its page's URL, access token included, to its output
+        fd = os.open(output, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         os.dup2(fd, 1)
         os.dup2(fd, 2)
         os.close(fd)

@@ -63,11 +63,15 @@ class PilotInput:
 
 def _num(d: dict, key: str, lo: float, hi: float) -> float:
     v = d.get(key)
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ValueError(f"input.{key} must be a finite number, got {v!r}")
-    if not lo <= v <= hi:
-        raise ValueError(f"input.{key} must be in [{lo:g}, {hi:g}], got {v!r}")
-    return float(v)
+    try:  # (an integer too large for a float: not finite either)
+        f = math.nan if isinstance(v, bool) or not isinstance(v, int | float) else float(v)
+    except OverflowError:
+        f = math.inf
+    if not math.isfinite(f):
+        raise ValueError(f"input.{key} must be a finite number, got {v!r:.40}")
+    if not lo <= f <= hi:
+        raise ValueError(f"input.{key} must be in [{lo:g}, {hi:g}], got {v!r:.40}")
+    return f
 
 
 def parse_input(d: object) -> PilotInput:

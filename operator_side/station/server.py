@@ -33,6 +33,13 @@ STATIC_FILES = ("index.html", "station.js", "autopilot.js")
 _TYPES = {".html": "text/html", ".js": "text/javascript"}
 
 
+async def _no_framing(request: web.Request, response: web.StreamResponse) -> None:
+    """No page of another site may frame the station's (keys typed into a frame would
+    drive the car): every response says so, for old browsers and new."""
+    response.headers["X-Frame-Options"] = "DENY"
+    response.headers["Content-Security-Policy"] = "frame-ancestors 'none'"
+
+
 class StationServer:
     """aiohttp in a thread: ``/`` the page, ``/static/*`` its scripts, ``/ws`` the link.
 
@@ -99,6 +106,7 @@ class StationServer:
 
     async def _serve(self) -> None:
         app = web.Application(middlewares=[self._guard])
+        app.on_response_prepare.append(_no_framing)
         app.router.add_get("/", self._index)
         app.router.add_get("/static/{name}", self._static)
         app.router.add_get("/ws", self._ws)
@@ -202,7 +210,7 @@ class StationServer:
                 try:
                     obj = json.loads(msg.data)
                     kind = obj.get("type") if isinstance(obj, dict) else None
-                except ValueError:
+                except (ValueError, RecursionError):  # (nested 5000 deep in 10 kB)
                     kind = None
                 if kind == "input":
                     if client is self._clients[-1]:  # the newest page drives
