@@ -281,6 +281,15 @@ class Policy:
         if t_send_us < now_us - self.max_age_us:
             raise AuthError("old", f"sent at {t_send_us} µs, {now_us - t_send_us} µs ago")
 
+    def check_beat_time(self, t_send_us: int, now_us: int) -> None:
+        """As :meth:`check_time` for a heartbeat, whose age may not pass the heartbeat
+        timeout: an older one says nothing of the sender now (a replayed or held-back
+        beat would keep a dead peer alive)."""
+        if t_send_us < now_us - int(self.heartbeat_timeout_s * 1e6):
+            raise AuthError("old", f"heartbeat sent at {t_send_us} µs, "
+                            f"{now_us - t_send_us} µs ago")
+        self.check_time(t_send_us, now_us)
+
 
 class Auth:
     """One node's keys for one run and its freshness policy."""

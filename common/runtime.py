@@ -404,7 +404,11 @@ class Inbox:
 
     def _on_heartbeat(self, frame: Heartbeat) -> None:
         """A heartbeat of the proxy (empty payload) or one it relays (the sender's, with
-        its end-to-end tag): each sender's in order, once."""
+        its end-to-end tag): each sender's in order, once, and (wall clock on a shared
+        timeline) younger than the heartbeat timeout."""
+        beat_bounds = self.time_bounds and not self.by_time_stamp  # beats run on wall time
+        if beat_bounds:
+            self.policy.check_beat_time(frame.t_send_us, self.now_us())
         seen = self._window(self._beat_windows, "/" + frame.sender).check(frame.seq)
         if seen is not None:
             raise AuthError(seen, f"heartbeat seq {frame.seq} of {frame.sender}")
@@ -416,6 +420,8 @@ class Inbox:
         hb = decode(frame.payload)
         if type(hb) is not Heartbeat or hb.payload:
             raise DecodeError(f"a relayed heartbeat must be a bare heartbeat, got {hb.TYPE}")
+        if beat_bounds:  # (the proxy, trusted with timing only, may not hold it back)
+            self.policy.check_beat_time(hb.t_send_us, self.now_us())
         seen = self._window(self._beat_windows, hb.sender).check(hb.seq)
         if seen is not None:
             raise AuthError(seen, f"heartbeat seq {hb.seq} of {hb.sender}")

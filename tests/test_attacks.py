@@ -530,3 +530,32 @@ def test_a_keyrings_repr_shows_no_key():
     ring = Keyring.generate()
     assert all(k.hex() not in repr(ring) and repr(k) not in repr(ring)
                for k in ring.keys.values())
+
+
+def test_a_heartbeat_older_than_the_timeout_keeps_no_peer_alive():
+    """Wall clock on a shared timeline: a relayed heartbeat (or the proxy's own) older than
+    the heartbeat timeout is rejected, so a recorded or held-back beat keeps no dead peer
+    alive; a fresh one counts. (The security review's case: a day-old relayed beat.)"""
+    import threading
+
+    from common.runtime import Beats
+
+    now = 50_000_000
+    day = 86_400_000_000
+    op, px = Auth.for_tests("r", "operator"), Auth.for_tests("r", "netem")
+
+    def relayed(t_us: int, seq: int) -> bytes:
+        hb = encode(Heartbeat(sender="operator", seq=seq, t_send_us=t_us))
+        return px.sealer("proxy/up").seal(encode(Heartbeat(
+            sender="netem", seq=seq, t_send_us=now, payload=hb,
+            payload_tag=op.sealer("e2e/up").mac(hb))))
+
+    beats = Beats(5.0, relays=("netem",))
+    ib = Inbox(keys.UP, RunLog(None), lambda: now, threading.Condition(threading.RLock()),
+               (SteerCommand,), Auth.for_tests("r", "vehicle"), by_time_stamp=False,
+               beats=beats, time_bounds=True)
+    ib.on_sample("k", relayed(now - day, 0))
+    ib.on_sample("k", relayed(now - 6_000_000, 1))  # past the 5 s timeout
+    assert not beats.fresh("operator") and ib.reject_reasons == {"old": 2}
+    ib.on_sample("k", relayed(now - 100_000, 2))
+    assert beats.fresh("operator") and ib.rejected == 2
