@@ -14,7 +14,10 @@ bridge see an operator like any other. What it adds:
   nothing, and the vehicle's watchdog stops the car;
 * ``station_inputs.csv``: every input sample as it arrived (the page's frame rate), written
   from the server's thread; ``station`` in ``operator_result.json``: input counts,
-  dead-man stops, input-to-wire latency, the page's frame rate, the process's CPU time.
+  dead-man stops, input-to-wire latency, the page's frame rate (the newest input's, once
+  per decision at the operator's rate: however fast a page sends, it grows with the run
+  only), the process's CPU
+  time.
 """
 
 from __future__ import annotations
@@ -110,7 +113,8 @@ class StationNode(OperatorNode):
         self._was_engaged = False
         self.inputs = self.bad_inputs = self.deadman_stops = self._bad_reported = 0
         self._bad_reason = ""
-        self._fps: list[float] = []
+        self._fps: list[float] = []  # the newest input's page frame rate, once a decision
+        self._fps_seq = -1  # (at the operator's rate, however fast a page sends)
         self._latency_ms: list[float] = []
         self._last_key_sent_ms = 0.0
         self._sent_seq = -1
@@ -157,8 +161,6 @@ class StationNode(OperatorNode):
             self.inputs += 1
             if usable(inp):
                 self._last_usable_s = t_rx_s
-            if inp.fps > 0:
-                self._fps.append(inp.fps)
         if self._csv is not None:
             self._csv.write(f"{self.now_us()},{time.time() * 1e3:.3f},{inp.seq},"
                             f"{inp.page_t_ms:.3f},{inp.steer:.5f},{inp.throttle:.4f},"
@@ -169,6 +171,9 @@ class StationNode(OperatorNode):
         """(newest input, dead-man holds); records the dead-man's changes as events."""
         with self._in_lock:
             inp, last = self._input, self._last_usable_s
+        if inp is not None and inp.seq != self._fps_seq and inp.fps > 0:
+            self._fps.append(inp.fps)
+            self._fps_seq = inp.seq
         on = inp is not None and engaged(time.monotonic(), last, self.pilot)
         if on != self._was_engaged:
             self._was_engaged = on
@@ -272,13 +277,11 @@ class StationNode(OperatorNode):
         out = super().result()
         wall = time.monotonic() - self._wall0
         cpu = time.process_time() - self._cpu0
-        with self._in_lock:
-            fps = list(self._fps)
         out["station"] = {
             "inputs": self.inputs, "bad_inputs": self.bad_inputs,
             "deadman_stops": self.deadman_stops, "connections": self.server.connections,
             "refused_requests": self.server.refused,
-            "input_to_wire_ms": _stats(self._latency_ms), "page_fps": _stats(fps),
+            "input_to_wire_ms": _stats(self._latency_ms), "page_fps": _stats(self._fps),
             "cpu_s": cpu, "wall_s": wall, "cpu_fraction": cpu / wall if wall > 0 else None}
         return out
 
