@@ -16,8 +16,7 @@ bridge see an operator like any other. What it adds:
   from the server's thread; ``station`` in ``operator_result.json``: input counts,
   dead-man stops, input-to-wire latency, the page's frame rate (the newest input's, once
   per decision at the operator's rate: however fast a page sends, it grows with the run
-  only), the process's CPU
-  time.
+  only), the process's CPU time.
 """
 
 from __future__ import annotations
