@@ -402,12 +402,19 @@ class AuthSettings:
                       heartbeat_timeout_s=self.heartbeat_timeout_s)
 
 
+DEFAULT_RUN_ID = "run"
+"""The placeholder run id: ``srpt run`` replaces it with a fresh one."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Everything a run needs; the same file configures all three nodes."""
 
-    run_id: str = "run"
-    """Namespace of the run's Zenoh keys and name of its folder."""
+    run_id: str = DEFAULT_RUN_ID
+    """Namespace of the run's Zenoh keys, the run's keys derive from it, and name of its
+    folder; ``srpt run`` makes a fresh one for the default, a node started alone refuses
+    it (a run that reuses an id, with the same key file, accepts what was recorded of the
+    other)."""
     seed: int = 1
     """Seed of every random generator in the run (netem, sensors)."""
     mode: str = "srpt-actual"

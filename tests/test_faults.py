@@ -233,9 +233,20 @@ def test_zenoh_errors_are_one_line_naming_the_endpoint():
         preflight.check_listen((f"tcp/192.0.2.1:{port}",), "zenoh.proxy.listen")
 
 
+@pytest.mark.parametrize("role", ["vehicle", "operator", "netem"])
+def test_a_node_started_alone_needs_a_run_id_of_its_own(tmp_path, role):
+    """The run's keys derive from its id: with the default one, every separate-host run
+    with the same key file would accept what was recorded of another (srpt run makes a
+    fresh id for its nodes)."""
+    rc, err, _ = srpt(role, "--run-dir", str(tmp_path / role))
+    assert rc == 2 and one_line(err).startswith(
+        f"srpt {role}: error: run_id: give this run an id of its own")
+
+
 def test_nothing_listening_at_connect_is_one_line_naming_it(tmp_path):
     ep = f"tcp/127.0.0.1:{runner.free_port()}"
     rc, err, wall_s = srpt("vehicle", "--connect", ep, "--set", "zenoh.startup_timeout_s=2.0",
+                           "--set", "run_id='alone'",
                            "--run-dir", str(tmp_path / "v"))
     print(f"\n[figure] srpt vehicle --connect, nothing listening, 2 s timeout: exit {rc} "
           f"after {wall_s:.2f} s")

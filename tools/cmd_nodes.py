@@ -73,7 +73,7 @@ def run_role(args: argparse.Namespace) -> int:
 
 def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
     from common.auth import ENV_VAR, find_keyring
-    from common.config import EndpointConfig, load_config, to_toml
+    from common.config import DEFAULT_RUN_ID, EndpointConfig, load_config, to_toml
     from tools import preflight
 
     cfg = load_config(args.config, args.overrides)
@@ -83,6 +83,11 @@ def _run_role(args: argparse.Namespace, signals: StopSignals) -> int:
                              connect=tuple(args.connect) if args.connect else ep.connect)
     cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, **{role: ep}))
     track = preflight.check_node(cfg, args.role)  # before any session or run folder
+    if cfg.run_id == DEFAULT_RUN_ID:  # srpt run gives its nodes a fresh one
+        raise ValueError(f"run_id: give this run an id of its own, the same for its nodes "
+                         f"(run_id in the config file, or --set run_id=NAME): the run's keys "
+                         f"derive from it, and with the default {DEFAULT_RUN_ID!r} every "
+                         f"run would accept what was recorded of another")
     keyring = find_keyring(args.keys or cfg.auth.key_file)
     os.environ.pop(ENV_VAR, None)  # read: not in what this node starts (the C compiler…)
     if keyring is None:

@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from common import jsonio
-from common.config import RunConfig, to_toml
+from common.config import DEFAULT_RUN_ID, RunConfig, to_toml
 from tools.node_process import (
     NodeProcess,
     node_args,
@@ -104,7 +104,7 @@ def unique_run_id(cfg: RunConfig) -> str:
 def prepare_run(cfg: RunConfig) -> tuple[RunConfig, Path]:
     """Resolve the run id, endpoints and paths; create the folder; write config.toml."""
     changes = {}
-    if cfg.run_id == "run":
+    if cfg.run_id == DEFAULT_RUN_ID:
         changes["run_id"] = unique_run_id(cfg)
     if cfg.delay.endswith(".toml"):
         changes["delay"] = str(Path(cfg.delay).expanduser().resolve())
