@@ -84,6 +84,16 @@ def test_cli_report(two_runs, tmp_path, capsys):
     assert cli.main(["report", str(tmp_path / "missing")]) == 2
 
 
+def test_the_report_links_its_figures_not_itself_and_names_a_bad_summary(two_runs, tmp_path):
+    text = write_report([s["run_dir"] for s in two_runs], tmp_path / "r")["report.md"]
+    assert "(trajectory.png)" in text.read_text() and "(report.md)" not in text.read_text()
+    bad = tmp_path / "bad"
+    shutil.copytree(two_runs[0]["run_dir"], bad)
+    (bad / "summary.json").write_text('{"mode": "la')
+    with pytest.raises(ValueError, match=r"bad/summary\.json: not valid JSON"):
+        load_run(bad)
+
+
 def test_fmt():
     assert [fmt(None), fmt(float("nan")), fmt(True), fmt(3), fmt(0.12345)] == \
         ["–", "–", "yes", "3", "0.123"]

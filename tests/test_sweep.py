@@ -49,7 +49,13 @@ def serial(tmp_path_factory):
     ({"grid": {"mode": []}}, "grid.mode must be a non-empty list"),
     ({"grid": {"mode": ["lad"]}, "cases": [{"mode": "lad"}]}, "mode is swept by both"),
     ({"grid": {"seed": [1, 2]}}, "sweep seeds with the top-level seeds list"),
-    ({"seeds": [1, 1]}, "a seed is listed twice"),
+    ({"seeds": [1, 1]}, "seeds: 1 is listed twice"),
+    ({"grid": {"operator.k1_radpm": [0.2, 0.21, 0.20]}}, "grid.operator.k1_radpm: 0.2 is "
+                                                          "listed twice"),
+    ({"grid": {"operator.k1_radpm": {"start": 0.1, "stop": 0.35, "step": 0.1}}},
+     "stop 0.35 is not start + a whole number of steps (the last value would be 0.3)"),
+    ({"cases": [{"mode": "lad"}, {"mode": "lad"}]}, "cases[1] is cases[0] again"),
+    ({"base": {"track": "nope.toml"}}, "track file not found: nope.toml"),
     ({"seeds": [1.5]}, "seeds must be integers"),
     ({"grid": {"operator.k1_radpm": {"start": 0.3, "stop": 0.2, "step": 0.01}}},
      "need step > 0 and stop >= start"),
@@ -344,6 +350,16 @@ def test_threshold_and_selection_arithmetic():
     # 0.3 did not complete; 0.1: 0.2/0.1 + 0.6/0.6 = 3; 0.2: 0.1/0.1 + 1.05/0.6 = 2.75
     assert res["best"] == 0.2 and res["argmin"] == {"dy_rms_m": 0.2, "dy_max_m": 0.1}
     assert res["best_row"]["score"] == pytest.approx(2.75) and not res["at_edge"]
+    # a count whose best is 0 is divided by its largest (0.1: 0/2, 0.2: 2/2); a name that
+    # is no column, or no value whose runs all completed: no selection, and why
+    for r, stops in zip(rows, (0, 0, 2, 2, 0, 0), strict=True):
+        r["safe_stops"] = stops
+    res = select_best(rows, "x", ["dy_max_m", "safe_stops"])  # 0.1: 1 + 0; 0.2: 1.75 + 1
+    assert res["best"] == 0.1 and res["best_row"]["score"] == pytest.approx(1.0)
+    assert select_best(rows, "x", ["dy_rms"])["why"] == "not a result column: dy_rms"
+    late = [{**r, "completed": False} for r in rows]
+    assert select_best(late, "x", ["dy_rms_m"])["why"] == "no value of x completed all its runs"
+    assert select_best(late, "x", ["dy_rms_m"])["at_edge"] is False
 
 
 @pytest.mark.slow

@@ -84,7 +84,7 @@ def run_sweep_cmd(args: argparse.Namespace) -> int:
         res = select_best([r for r in rows if r["status"] == "ok"], spec.select.by,
                           spec.select.minimise)
         if res["best"] is None:
-            print(f"no value of {spec.select.by} completed all its runs: nothing to select")
+            print(f"nothing to select: {res['why']}")
         else:
             print(f"best {spec.select.by} = {res['best']} (minimising "
                   f"{' + '.join(spec.select.minimise)}, each over its minimum; alone: "

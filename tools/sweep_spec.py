@@ -231,6 +231,9 @@ def parse_spec(d: Mapping[str, Any], base_dir: str | Path = ".", default_name: s
     if not isinstance(cases, list) or not all(isinstance(c, Mapping) for c in cases):
         raise ValueError("cases must be an array of tables ([[cases]])")
     cases = tuple(_settings(c, f"cases[{i}]") for i, c in enumerate(cases))
+    for i, c in enumerate(cases):
+        if c in cases[:i]:
+            raise ValueError(f"cases[{i}] is cases[{cases.index(c)}] again")
     case_keys: set[str] = set().union(*(set(c) for c in cases)) if cases else set()
     zips = tuple(_zip(n, t) for n, t in _table(d.get("zip", {}), "zip").items())
     grid = tuple((k, _values(v, f"grid.{k}"))
@@ -241,8 +244,6 @@ def parse_spec(d: Mapping[str, Any], base_dir: str | Path = ".", default_name: s
     for s in seeds:
         if isinstance(s, bool) or not isinstance(s, int):
             raise ValueError(f"seeds must be integers, got {s!r}")
-    if len(set(seeds)) != len(seeds):
-        raise ValueError("seeds: a seed is listed twice")
     owners: dict[str, str] = {}
     for where, keys in ([("cases", case_keys)] + [(f"zip.{n}", set(r[0])) for n, r in zips]
                         + [("grid", {k for k, _ in grid})]
@@ -339,6 +340,10 @@ def _range(v: Mapping, key: str) -> list:
     n = int(math.floor((stop - start) / step + 1e-9)) + 1
     if n > 100_000:
         raise ValueError(f"{key}: {n} values is too many")
+    last = start + (n - 1) * step
+    if abs(last - stop) > 1e-9 * max(1.0, abs(stop)):  # the stop is included: on a step
+        raise ValueError(f"{key}: stop {stop!r} is not start + a whole number of steps "
+                         f"(the last value would be {round(last, 12)!r})")
     if all(isinstance(x, int) for x in (start, stop, step)):
         return [start + i * step for i in range(n)]
     # round away the binary residue of start + i·step (0.17 + 3·0.002 = 0.17600000000000002)
@@ -353,9 +358,11 @@ def _values(v, key: str) -> tuple:
     if not isinstance(v, list) or not v:
         raise ValueError(f"{key} must be a non-empty list or a range {{start, stop, step}}, "
                          f"got {v!r}")
-    for x in v:
+    for i, x in enumerate(v):
         if isinstance(x, list | Mapping):
             raise ValueError(f"{key}: values must be numbers, strings or booleans, got {x!r}")
+        if any(x == y and type(x) is type(y) for y in v[:i]):
+            raise ValueError(f"{key}: {x!r} is listed twice")
     return tuple(v)
 
 
@@ -454,10 +461,13 @@ def normalise(settings: dict[str, Any], base_dir: str) -> dict[str, Any]:
     """
     s = dict(settings)
     s.setdefault("seed", 1)
-    for k in ("track", "delay"):
-        if isinstance(s.get(k), str) and s[k].endswith(".toml"):
-            s[k] = _resolve_path(s[k], base_dir)
+    for k in ("track", "delay"):  # (a delay that is no file is a preset's name)
+        v = s.get(k)
+        if isinstance(v, str) and v and (k == "track" or v.endswith(".toml")):
+            s[k] = _resolve_path(v, base_dir)
     try:
+        if s.get("track") and not Path(s["track"]).expanduser().is_file():
+            raise FileNotFoundError(f"track file not found: {s['track']}")
         cfg, link = point_config(s, base_dir)
     except (ValueError, FileNotFoundError) as exc:
         shown = ", ".join(f"{k}={v!r}" for k, v in s.items())

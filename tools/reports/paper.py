@@ -113,7 +113,7 @@ def plot_k1(sweep_dir: str | Path, path: Path) -> float | None:
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, layout="constrained")
     for ax, key, lab in zip(axes, ("dy_rms_m", "dy_max_m"), ("RMS ΔY [m]", "max |ΔY| [m]"),
                             strict=True):
-        v = np.array([float(r.get(key, math.nan)) for r in rows])
+        v = np.array([math.nan if r.get(key) is None else float(r[key]) for r in rows])
         ax.plot(k1[ok], v[ok], ".-", color="tab:red", label="look-ahead driver, A–C, no delay")
         if (~ok).any():
             ax.plot(k1[~ok], v[~ok], "x", color="k", label="left the road")
@@ -373,16 +373,22 @@ def claims_markdown(rows: list[dict], k1_sweep: str | Path | None = None) -> str
                 f"largest spread of max abs(ΔY) over the SRPT modes in a region: {worst[0]:.3f} m "
                 f"({worst[1]}); {crit}", worst[0] <= tol)
     lad_d, act_d = _rows(rows, "lad", "paper"), _rows(rows, "srpt-actual", "paper")
+    def lap(r) -> str:  # a run that ended early (vehicle.s_end_m) has regions without bars
+        if not r["completed"]:
+            return "left the road"
+        missing = [g for g in regions if not isinstance(r.get(f"{g}_dy_max_m"), float)]
+        return f"ended before {missing[0]}" if missing else "completed"
+
     add("the look-ahead driver completes the delayed lap (Fig. 11, bars in every region)",
-        ", ".join(f"seed {r.get('seed', '?')}: {'completed' if r['completed'] else 'left the road'}"
-                  for r in lad_d) or "–",
-        all(bool(r["completed"]) for r in lad_d) if lad_d else None)
+        ", ".join(f"seed {r.get('seed', '?')}: {lap(r)}" for r in lad_d) or "–",
+        all(lap(r) == "completed" for r in lad_d) if lad_d else None)
     for g in ("C", "H"):
         if lad_d and act_d:
             lv, av = _vals(lad_d, f"{g}_dy_max_m"), _vals(act_d, f"{g}_dy_max_m")
             ratio = min(lv) / max(av) if lv and av else math.nan
             add(f"Obs II: with delay, SRPT much better than the driver in {g}",
-                f"max abs(ΔY) driver {rng(lv)} m, srpt-actual {rng(av)} m (ratio ≥ {ratio:.1f})",
+                f"max abs(ΔY) driver {rng(lv)} m, srpt-actual {rng(av)} m"
+                + (f" (ratio ≥ {ratio:.1f})" if math.isfinite(ratio) else ""),
                 ratio >= 2.0 if math.isfinite(ratio) else None)
     lad_n = _rows(rows, "lad", "none")
     for d, sel_lad in (("none", lad_n), ("paper", lad_d)):

@@ -81,6 +81,9 @@ def write_report(run_dirs: list[str | Path], out_dir: str | Path) -> dict[str, P
     if not run_dirs:
         raise ValueError("no run folders given")
     runs = [load_run(d) for d in run_dirs]
+    regions = [r.name for r in runs[0].track.regions]
+    if any([r.name for r in run.track.regions] != regions for run in runs):  # one map
+        raise ValueError("the runs are on tracks with different regions: report them apart")
     labels = run_labels(runs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,6 +97,7 @@ def write_report(run_dirs: list[str | Path], out_dir: str | Path) -> dict[str, P
         paths.update({name: out / name for name in EKF_FIGURES})
         plot_ekf_states(ekf_runs, ekf_labels, paths["ekf_states.png"])
         plot_ekf_window(ekf_runs, ekf_labels, paths["ekf_window.png"])
+    figures = [p.name for p in paths.values()]  # (the report itself is none of them)
     paths["report.md"] = out / "report.md"
-    paths["report.md"].write_text(markdown(runs, labels, [p.name for p in paths.values()]))
+    paths["report.md"].write_text(markdown(runs, labels, figures))
     return paths

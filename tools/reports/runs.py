@@ -95,7 +95,11 @@ def load_run(run_dir: str | Path) -> RunData:
     traj = read_traj(traj_path)
     path = run_dir / "summary.json"
     if path.is_file():
-        return RunData(run_dir, json.loads(path.read_text()), traj, track, True)
+        try:
+            summary = json.loads(path.read_text())
+        except ValueError as exc:  # (json's text says where, not which file)
+            raise ValueError(f"{path}: not valid JSON: {exc}") from None
+        return RunData(run_dir, summary, traj, track, True)
     return RunData(run_dir, _summary_from_traj(run_dir, config, traj, track), traj, track,
                    False)
 

@@ -20,7 +20,10 @@ figures in ``minimise`` are averaged over the other points with that value (seed
 values whose every run completed compete. Each figure is divided by its smallest value
 over the competing values, and the value with the smallest sum of these ratios wins: the
 paper asks for "less ΔY_RMS and less ΔY_max" without weights, and the ratios weigh a 1 %
-change of either equally. The individual minimisers are reported too.
+change of either equally. A figure whose smallest value is 0 (a count: safe stops,
+dropped messages) is divided by its largest instead (by 1 if that is 0 too). The
+individual minimisers are reported too; without a selection (a name that is no result
+column, no value whose runs all completed) ``best`` is None and ``why`` says why.
 """
 
 from __future__ import annotations
@@ -203,6 +206,11 @@ def thresholds(rows: list[dict], keys: list[str], x: str, limit_m: float = 1.0,
 def select_best(rows: list[dict], by: str, minimise: list[str] | tuple[str, ...]
                 ) -> dict[str, Any]:
     """The value of ``by`` minimising the normalised sum of ``minimise`` (module doc)."""
+    none = {"by": by, "minimise": list(minimise), "best": None, "argmin": {},
+            "at_edge": False, "table": []}
+    unknown = [f for f in minimise if not any(f in r for r in rows)]
+    if rows and unknown:
+        return {**none, "why": f"not a result column: {', '.join(unknown)}"}
     groups: dict[Any, list[dict]] = defaultdict(list)
     for r in rows:
         if r.get("status") == "ok" and r.get(by) is not None:
@@ -218,13 +226,14 @@ def select_best(rows: list[dict], by: str, minimise: list[str] | tuple[str, ...]
                       **figs})
     comp = [t for t in table if t["completed"] and all(t[f] is not None for f in minimise)]
     if not comp:
-        return {"by": by, "minimise": list(minimise), "best": None, "table": table,
-                "argmin": {}}
-    mins = {f: min(t[f] for t in comp) for f in minimise}
+        return {**none, "table": table, "why": f"no value of {by} completed all its runs"}
+    scale = {}
+    for f in minimise:
+        lo, hi = min(t[f] for t in comp), max(t[f] for t in comp)
+        scale[f] = lo if lo > 0 else hi if hi > 0 else 1.0
     for t in table:
-        t["score"] = (sum(t[f] / mins[f] for f in minimise) if t in comp and
-                      all(mins[f] > 0 for f in minimise) else None)
-    best = min((t for t in comp if t["score"] is not None), key=lambda t: t["score"])
+        t["score"] = sum(t[f] / scale[f] for f in minimise) if t in comp else None
+    best = min(comp, key=lambda t: t["score"])
     argmin = {f: min(comp, key=lambda t, f=f: t[f])["value"] for f in minimise}
     values = [t["value"] for t in table]
     return {"by": by, "minimise": list(minimise), "best": best["value"], "best_row": best,
@@ -348,13 +357,14 @@ def write_sweep_report(results: str | Path, out: str | Path | None = None,
         res = select_best(ok, sel["by"], sel["minimise"])
         paths["selection.json"] = out / "selection.json"
         paths["selection.json"].write_text(json.dumps(res, indent=1, default=str) + "\n")
-        md += [f"## Selection of {sel['by']}", "",
+        md += [f"## Selection of {sel['by']}", ""]
+        md += ([f"No selection: {res['why']}.", ""] if res["best"] is None else [
                f"Minimising {' and '.join(sel['minimise'])} (each divided by its smallest "
                f"value over the completed runs, summed): **{sel['by']} = "
                f"{_fmt(res['best'])}**; minimisers of each alone: "
                + ", ".join(f"{f}: {_fmt(v)}" for f, v in res["argmin"].items()) + "."
                + (" The best value is at the edge of the swept range: the minimum may lie "
-                  "outside it." if res["at_edge"] else ""), ""]
+                  "outside it." if res["at_edge"] else ""), ""])
     if failed:
         md += ["## Failed points", "", "| point | error |", "|---|---|"]
         md += [f"| {r['point_id']} | {str(r.get('error'))[:200]} |" for r in failed]
