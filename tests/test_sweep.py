@@ -375,3 +375,14 @@ def test_zenoh_transport_gives_the_inprocess_results(tmp_path):
     assert (Path(b[0]["run_dir"]) / "netem.stderr").exists()  # the proxy ran as a process
     same = {k: v for k, v in _comparable(a[0]).items() if k != "transport"}
     assert same == {k: v for k, v in _comparable(b[0]).items() if k != "transport"}
+
+
+def test_a_link_file_edited_between_two_runs_gives_its_points_new_ids(tmp_path):
+    link = tmp_path / "mylink.toml"
+    link.write_text('[uplink.delay]\nmodel = "constant"\nvalue_s = 0.06\n')
+    spec = {"base": {"mode": "lad", "delay": "mylink.toml"},
+            "grid": {"operator.k1_radpm": [0.2]}}
+    before = parse_spec(spec, base_dir=str(tmp_path)).points()[0]
+    link.write_text('[uplink.delay]\nmodel = "constant"\nvalue_s = 0.25\n')
+    after = parse_spec(spec, base_dir=str(tmp_path)).points()[0]
+    assert before.settings == after.settings and before.point_id != after.point_id

@@ -49,8 +49,10 @@ paths (``track``, ``delay``, trace paths) are relative to the spec file's folder
 
 Every point is validated at load time (its run config and its link pair), so a bad value
 is reported before anything runs, naming the point and the key. The point id
-(:func:`point_id`) is a hash of the point's resolved settings: the same settings give the
-same id in any spec, which is what lets a rerun skip finished points.
+(:func:`point_id`) is a hash of the point's resolved settings and of the track and link
+files they name: the same settings (and files) give the same id in any spec, which is what
+lets a rerun skip finished points; a default spelled out is a setting of its own, and
+gives another id than the same point without it.
 """
 
 from __future__ import annotations
@@ -524,6 +526,12 @@ def point_config(settings: dict[str, Any], base_dir: str = ".",
 
 
 def point_id(settings: dict[str, Any]) -> str:
-    """``p`` + 12 hex digits of SHA-256 over the settings as canonical JSON."""
-    text = json.dumps(settings, sort_keys=True, separators=(",", ":"), default=str)
+    """``p`` + 12 hex digits of SHA-256 over the settings as canonical JSON, with the
+    contents of the track and link files they name: a file edited between two runs of a
+    sweep gives its points new ids, so the resumed sweep runs them again instead of keeping
+    results of the old file (a trace file a link file names is not followed)."""
+    files = {k: hashlib.sha256(Path(v).read_bytes()).hexdigest() for k in ("track", "delay")
+             if isinstance(v := settings.get(k), str) and v and Path(v).is_file()}
+    text = json.dumps({**settings, **{f"{k}#sha256": d for k, d in files.items()}},
+                      sort_keys=True, separators=(",", ":"), default=str)
     return "p" + hashlib.sha256(text.encode()).hexdigest()[:12]
