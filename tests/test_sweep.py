@@ -386,3 +386,12 @@ def test_a_link_file_edited_between_two_runs_gives_its_points_new_ids(tmp_path):
     link.write_text('[uplink.delay]\nmodel = "constant"\nvalue_s = 0.25\n')
     after = parse_spec(spec, base_dir=str(tmp_path)).points()[0]
     assert before.settings == after.settings and before.point_id != after.point_id
+
+
+def test_the_report_takes_the_regions_in_the_tracks_order():
+    from tools.reports.sweep import regions_with_data
+
+    rows = [{"status": "failed"},
+            {"status": "ok", "approach_dy_max_m": 0.1, "lane_change_dy_max_m": 0.3,
+             "exit_dy_max_m": 0.2, "ekf_approach_dy_max_m": 0.0}]
+    assert regions_with_data(rows) == ["approach", "lane_change", "exit"]

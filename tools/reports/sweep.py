@@ -136,11 +136,11 @@ def _value(row: dict, region: str, fig: str):
 
 
 def regions_with_data(rows: list[dict]) -> list[str]:
-    """Regions some run has figures for, except those that begin where the runs end
-    (``vehicle.s_end_m``: a run that stops at a region's boundary projects a few samples
-    into the next one)."""
-    names = sorted({c[:-len("_dy_max_m")] for c in rows[0] if c.endswith("_dy_max_m")
-                    and not c.startswith("ekf_")})
+    """Regions some run has figures for, in the track's order (the columns'), except those
+    that begin where the runs end (``vehicle.s_end_m``: a run that stops at a region's
+    boundary projects a few samples into the next one)."""
+    names = list(dict.fromkeys(c[:-len("_dy_max_m")] for r in rows for c in r
+                               if c.endswith("_dy_max_m") and not c.startswith("ekf_")))
     names = [n for n in names if any(_value(r, n, "dy_max_m") is not None for r in rows)]
     ends = [r.get("vehicle.s_end_m") for r in rows]
     if names and ends and all(isinstance(e, int | float) and e > 0 for e in ends):
