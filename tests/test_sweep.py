@@ -395,3 +395,11 @@ def test_the_report_takes_the_regions_in_the_tracks_order():
             {"status": "ok", "approach_dy_max_m": 0.1, "lane_change_dy_max_m": 0.3,
              "exit_dy_max_m": 0.2, "ekf_approach_dy_max_m": 0.0}]
     assert regions_with_data(rows) == ["approach", "lane_change", "exit"]
+
+
+def test_the_tables_mode_delay_and_noise_set_are_filled_when_not_given(tmp_path):
+    spec = parse_spec({"base": {"mode": "srpt-ekf", "vehicle.s_end_m": 10.0},
+                       "grid": {"operator.k1_radpm": [0.2]}})
+    (row,) = sw.run_sweep(spec, tmp_path, workers=0, progress=False)
+    assert (row["status"], row["mode"], row["delay"], row["noise_set"]) == (
+        "ok", "srpt-ekf", "paper", 1)

@@ -197,6 +197,10 @@ def run_point(point: dict[str, Any]) -> dict[str, Any]:
     try:
         cfg, link = point_config(settings, point["base_dir"], run_id=pid,
                                  out_dir=str(out / "runs"), transport=point["transport"])
+        # the table's columns, given or not (the noise set only where srpt-ekf uses it)
+        row.setdefault("mode", cfg.mode)
+        row.setdefault("delay", cfg.delay)
+        row.setdefault("noise_set", cfg.noise_set if cfg.mode == "srpt-ekf" else None)
         if link is not None:
             (out / "links").mkdir(parents=True, exist_ok=True)
             link_path = out / "links" / f"{pid}.toml"
