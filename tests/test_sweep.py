@@ -403,3 +403,17 @@ def test_the_tables_mode_delay_and_noise_set_are_filled_when_not_given(tmp_path)
     (row,) = sw.run_sweep(spec, tmp_path, workers=0, progress=False)
     assert (row["status"], row["mode"], row["delay"], row["noise_set"]) == (
         "ok", "srpt-ekf", "paper", 1)
+
+
+def test_line_labels_keep_keys_apart_and_the_table_keeps_the_noise_set():
+    from tools.reports.sweep import line_label, point_table
+
+    keys = ["downlink.delay.loc_s", "uplink.delay.loc_s", "operator.k1_radpm"]
+    row = {"mode": "lad", "downlink.delay.loc_s": 0.2, "uplink.delay.loc_s": 0.05,
+           "operator.k1_radpm": 0.2}
+    assert line_label(row, keys, "operator.k1_radpm") == (
+        "lad downlink.delay.loc_s=0.2 uplink.delay.loc_s=0.05")
+    rows = [{"mode": "srpt-ekf", "noise_set": n, "completed": True, "dy_max_m": 0.1,
+             "dy_rms_m": 0.05} for n in (1, 2)]
+    head = point_table(rows, ["noise_set"])[2]
+    assert head.startswith("| noise_set |")

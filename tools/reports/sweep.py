@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -123,10 +124,11 @@ def line_label(row: dict, keys: list[str], x: str, axes: list[list[str]] | None 
     along = next((a for a in (axes or []) if x in a), [x])
     mode = row.get("mode")
     parts = [f"srpt-ekf/{row.get('noise_set')}" if mode == "srpt-ekf" else str(mode)]
-    for k in keys:
+    last = [k.rsplit(".", 1)[-1] for k in keys]
+    for k, name in zip(keys, last, strict=True):
         if k in along or k in ("seed", "mode", "noise_set"):
             continue
-        parts.append(f"{k.rsplit('.', 1)[-1]}={row.get(k)}")
+        parts.append(f"{name if last.count(name) == 1 else k}={row.get(k)}")  # (unique)
     return " ".join(parts)
 
 
@@ -280,9 +282,12 @@ def plot_param(rows: list[dict], keys: list[str], x: str, path: Path,
                 names.append(n)
     fig.legend(handles, names, loc="upper center", ncol=min(len(names), 7), fontsize=8,
                frameon=False)
-    fig.suptitle(f"ΔY against {x}: line = mean over seeds, band = min-max over seeds, "
-                 f"x = run did not complete", y=0.005, va="bottom", fontsize=9)
-    fig.tight_layout(rect=(0, 0.03, 1, 0.95))
+    note = (f"ΔY against {x}: line = mean over seeds, band = min-max over seeds, x = run did "
+            f"not complete")
+    width = int(fig.get_figwidth() * 72 / 9 * 1.6)  # characters of 9 pt across the figure
+    lines = textwrap.wrap(note, width)  # (a narrow figure cut it at both edges)
+    fig.suptitle("\n".join(lines), y=0.005, va="bottom", fontsize=9)
+    fig.tight_layout(rect=(0, 0.015 + 0.018 * len(lines), 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -295,7 +300,7 @@ MAX_TABLE_ROWS = 200
 def point_table(rows: list[dict], keys: list[str]) -> list[str]:
     """Markdown lines: one row per point, max |ΔY| / RMS ΔY per region and for the run."""
     regions = regions_with_data(rows)
-    shown = [k for k in keys if k not in ("noise_set",)]
+    shown = [k for k in keys if k != "noise_set" or "mode" not in keys]  # (mode shows it)
     head = ["mode" if k == "mode" else k for k in shown] + ["completed", "run"] + regions
     md = ["## Points (max |ΔY| / RMS ΔY, m)", "", "| " + " | ".join(head) + " |",
           "|" + "---|" * len(head)]
