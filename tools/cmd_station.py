@@ -39,7 +39,9 @@ def add_station_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--port", type=int, default=None,
                    help="TCP port of the page (default 8765; 0: any free port)")
     g.add_argument("--token", default=None,
-                   help="access token of an exposed page (default: a fresh random one)")
+                   help="access token of an exposed page (default: a fresh random one; "
+                        "a token given here is visible to local users in ps: prefer "
+                        "token in --station-config, a file of mode 0600)")
 
 
 def station_config(args: argparse.Namespace):
