@@ -144,6 +144,9 @@ def test_guard_caps_the_demand_near_its_limit_and_releases():
         _, g, event = guard_apply(g, lim, -3.0)
         assert (event is not None) is (k == lim.release_ticks - 1)
     assert not g.engaged and event[1].startswith("speed guard released")
+    for _ in range(lim.guard_window):  # far over (a bad sensor, a fast start): a_min at most
+        g = guard_observe(g, lim, 2.0 * V_REF)
+    assert guard_apply(g, lim, 1.0)[0] == -3.0 == lim.accel_min_mps2
 
 
 def test_watchdog_holds_a_fault_for_the_rest_of_the_run():

@@ -5,7 +5,11 @@ Prediction model: a dynamic single-track model with Magic-Formula axle forces at
 why region G is harder for it (paper Observation III). States ``[x, y, ψ, v_x, v_y, r,
 δ]`` (:class:`NS`), inputs ``[δ̇, a]`` (paper eqs. ``inputConstraints1/2``). The axle
 force curves use the paper's cornering stiffness (Table ``vehicleParameters``) as slope and
-μ m_axle g as peak, the same shape factor as the plant's tyres (:mod:`vehicle_side.tyre`).
+μ m_axle g as peak and the plant's shape factor C_y (:mod:`vehicle_side.tyre`) but no
+curvature factor (E_y = 0): the same slope, a later peak (α ≈ 15° against the plant's ≈ 11°
+at μ = 1; measured), which matters only near saturation. The front longitudinal force in
+the lateral and yaw rows is m·a, the front's share of a drive force; under braking
+(rare here, at small δ) eq. ``eq Fxf`` would give it γ·m·a, as the EKF's model does.
 
 Optimal control problem, horizon ``horizon_s`` = 1 s in ``n_steps`` = 20 intervals, RK4 with
 ``substeps`` per interval, the inputs move-blocked [3] (``input_blocks``: one input pair for

@@ -82,7 +82,9 @@ class VehicleParams:
     """Rear damper rate at the wheel, N s/m: damping ratio ≈ 0.3."""
     antiroll_front_nm_per_rad: float = 30_000.0
     """Front anti-roll bar roll stiffness, N m/rad. With the springs, total roll gradient
-    ≈ 4.5 °/g, typical 4-6 °/g for a sedan [3] ch. 8."""
+    ≈ 4.5 °/g from the suspension alone, ≈ 5.8 °/g in the plant's steady turn (the tyres'
+    vertical compliance in series; 1.13° at 0.195 g, measured); typical 4-6 °/g for a
+    sedan [3] ch. 8."""
     antiroll_rear_nm_per_rad: float = 10_000.0
     """Rear anti-roll bar roll stiffness, N m/rad (FWD cars carry most roll stiffness front)."""
     tyre_vertical_stiffness_npm: float = 230_000.0

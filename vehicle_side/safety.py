@@ -69,6 +69,7 @@ from statistics import NormalDist
 from typing import NamedTuple
 
 from common.config import SafetyConfig
+from vehicle_side.params import VehicleParams
 from vehicle_side.sensors import N_MEAS
 
 RELEASE_S = 0.5
@@ -120,10 +121,13 @@ class SafetyLimits:
     release_ticks: int
     """Ticks without capping after which the guard counts as released, -."""
     tick_s: float
+    accel_min_mps2: float = VehicleParams.accel_min_mps2
+    """a_min (paper eq. ``inputConstraints2``): the guard's cap is never below it, m/s²."""
 
     @classmethod
     def from_config(cls, cfg: SafetyConfig, v_ref_mps: float, tick_s: float,
-                    with_ekf: bool, n_meas: int = N_MEAS) -> SafetyLimits:
+                    with_ekf: bool, n_meas: int = N_MEAS,
+                    accel_min_mps2: float = VehicleParams.accel_min_mps2) -> SafetyLimits:
         window = max(1, round(cfg.nis_window_s / tick_s))
         return cls(monitor=cfg.monitor and with_ekf, window=window,
                    nis_gate=nis_gate(window, n_meas, cfg.nis_false_alarm, cfg.nis_inflation),
@@ -136,7 +140,8 @@ class SafetyLimits:
                    guard_gain_1ps=cfg.speed_guard_gain_1ps,
                    guard_window=max(1, round(cfg.speed_guard_window_s / tick_s)),
                    bound_mps=cfg.speed_limit_ratio * v_ref_mps,
-                   release_ticks=max(1, round(RELEASE_S / tick_s)), tick_s=tick_s)
+                   release_ticks=max(1, round(RELEASE_S / tick_s)), tick_s=tick_s,
+                   accel_min_mps2=accel_min_mps2)
 
 
 class MonitorState(NamedTuple):
@@ -234,13 +239,15 @@ def guard_observe(g: GuardState, lim: SafetyLimits, reading_mps: float) -> Guard
 
 def guard_cap(g: GuardState, lim: SafetyLimits) -> float:
     """Ceiling on the acceleration demand, m/s² (inf until the window of readings is full,
-    or off): gain × (limit − r̄), the limit the hold speed while engaged. (A mean of fewer
-    readings is noisier: at the start of a lap with the 1.05 gain, the first reading alone
-    reaches 1.068 V_Ref, measured.)"""
+    or off): gain × (limit − r̄), the limit the hold speed while engaged, and never below
+    a_min: the car brakes no harder for the guard than it may. (A mean of fewer readings
+    is noisier: at the start of a lap with the 1.05 gain, the first reading alone reaches
+    1.068 V_Ref, measured.)"""
     if not lim.guard or len(g.readings) < lim.guard_window:
         return math.inf
     target = lim.guard_hold_mps if g.engaged else lim.guard_limit_mps
-    return lim.guard_gain_1ps * (target - sum(g.readings) / len(g.readings))
+    return max(lim.guard_gain_1ps * (target - sum(g.readings) / len(g.readings)),
+               lim.accel_min_mps2)
 
 
 def guard_apply(g: GuardState, lim: SafetyLimits, accel_mps2: float

@@ -197,8 +197,9 @@ class VehicleStack:
         self.lane_keeper = lane_keeper or LookaheadParams()
         self.v_ref = v_ref_mps
         self.safe_stop_decel = safe_stop_decel_mps2
-        self.safety = SafetyLimits.from_config(safety or SafetyConfig(), v_ref_mps,
-                                               TICK_US / 1e6, with_ekf=mode == "srpt-ekf")
+        self.safety = SafetyLimits.from_config(
+            safety or SafetyConfig(), v_ref_mps, TICK_US / 1e6, with_ekf=mode == "srpt-ekf",
+            accel_min_mps2=self.params.accel_min_mps2)
 
     @classmethod
     def from_config(cls, cfg: RunConfig, track: Track, plant: Plant | None = None,

@@ -43,7 +43,8 @@ class TyreParams:
     c_y: float = 1.3
     """Lateral shape factor C_y ([1] typical 1.2-1.4)."""
     e_y: float = -1.0
-    """Lateral curvature factor E_y: peak near α ≈ 9° at μ = 1 ([1] example tyre −1)."""
+    """Lateral curvature factor E_y: peak near α ≈ 11° at μ = 1 (10.4° rear, measured;
+    [1] example tyre −1)."""
     p_dy1: float = 1.0
     """Lateral peak friction at nominal load (times road μ)."""
     p_dy2: float = -0.10
