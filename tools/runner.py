@@ -123,8 +123,8 @@ def prepare_run(cfg: RunConfig) -> tuple[RunConfig, Path]:
         run_dir.mkdir(parents=True, exist_ok=False)
     except FileExistsError:  # e.g. a run folder's config.toml given back as it is
         raise ValueError(f"run_id {cfg.run_id!r}: the run folder {run_dir} exists already "
-                         f"(give another with --set run_id=NAME, or run_id = \"run\" for a "
-                         f"fresh one)") from None
+                         f"(give another with --set run_id=NAME, or run_id = "
+                         f"\"{DEFAULT_RUN_ID}\" for a fresh one)") from None
     (run_dir / "config.toml").write_text(to_toml(cfg))
     return cfg, run_dir
 

@@ -43,6 +43,7 @@ from tools.reports.runs import (
     load_run,
     md_table,
     mode_name,
+    require_one_track,
 )
 
 MODE_ORDER = ("lad", "srpt-actual", "srpt-ekf")
@@ -381,9 +382,8 @@ def write_experiment_report(run_dirs, out_dir, failed=(), k1_sweep=None) -> dict
     if not runs:
         why = "; ".join(f"{d}: {m}" for d, m in missing) or "no run folders given"
         raise ValueError(f"no run folder could be read: {why}")
+    require_one_track(runs)
     regions = [r.name for r in runs[0].track.regions]
-    if any([r.name for r in run.track.regions] != regions for run in runs):
-        raise ValueError("the runs are on tracks with different regions: report them apart")
     labels = experiment_labels(runs)
     rows = [result_row(r, lab) for r, lab in zip(runs, labels, strict=True)]
     have = {case_key(r.summary) for r in runs}

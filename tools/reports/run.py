@@ -21,7 +21,7 @@ from pathlib import Path
 
 from tools.reports.ekf import EKF_FIGURES, has_estimate, plot_ekf_states, plot_ekf_window
 from tools.reports.figures import plot_regions, plot_timeseries, plot_trajectory
-from tools.reports.runs import RunData, fmt, load_run, md_table, run_labels
+from tools.reports.runs import RunData, fmt, load_run, md_table, require_one_track, run_labels
 
 FIGURES = ("trajectory.png", "timeseries.png", "regions.png")
 
@@ -81,9 +81,7 @@ def write_report(run_dirs: list[str | Path], out_dir: str | Path) -> dict[str, P
     if not run_dirs:
         raise ValueError("no run folders given")
     runs = [load_run(d) for d in run_dirs]
-    regions = [r.name for r in runs[0].track.regions]
-    if any([r.name for r in run.track.regions] != regions for run in runs):  # one map
-        raise ValueError("the runs are on tracks with different regions: report them apart")
+    require_one_track(runs)
     labels = run_labels(runs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

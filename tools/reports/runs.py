@@ -104,6 +104,14 @@ def load_run(run_dir: str | Path) -> RunData:
                    False)
 
 
+def require_one_track(runs: list[RunData]) -> None:
+    """ValueError unless every run is on a track with the same regions (one map, one table:
+    the reports draw and tabulate them together)."""
+    regions = [r.name for r in runs[0].track.regions]
+    if any([r.name for r in run.track.regions] != regions for run in runs):
+        raise ValueError("the runs are on tracks with different regions: report them apart")
+
+
 def noise_set_of(summary: dict) -> int | None:
     """The noise set of an srpt-ekf run (None for other modes)."""
     if summary.get("mode") != "srpt-ekf":
